@@ -1,0 +1,14 @@
+"""UBVMS digital twin: the MuJoCo world, its fluid forces, scenarios and the run program.
+
+from twin import load_scenario, Twin
+tw = Twin(load_scenario("scenarios/paper_curve_1obs.toml"))
+tw.reset(seed=0)
+tw.set_fin_frequencies(10.0, 10.0)
+tw.advance(5.0)
+tw.truth()          # [x, y, psi, u, v, r]
+"""
+
+from twin.scenario import Scenario, ScenarioError, load_scenario
+from twin.sim import Twin
+
+__all__ = ["Scenario", "ScenarioError", "Twin", "load_scenario"]

@@ -1,0 +1,447 @@
+"""Scenario files: TOML in, frozen typed dataclasses out.
+
+A scenario is one TOML file with the sections below (each optional except
+``[scenario]``; every key has a default, documented on its field). Unknown
+sections or keys, wrong types and out-of-range values raise
+:class:`ScenarioError`, whose one-line message names the file, the key, the
+value and what is allowed.
+
+Overrides use dotted keys, ``section.key=value`` (and ``obstacles.N.key`` for
+the N-th obstacle, counting from 0). A string value is read as a TOML value
+(``3``, ``1.5``, ``true``, ``[1, 2]``, ``"text"``); if that fails it is taken
+as a bare string.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "CurrentConfig",
+    "DisturbanceConfig",
+    "ObstacleConfig",
+    "PathConfig",
+    "PhysicsConfig",
+    "PoolConfig",
+    "Scenario",
+    "ScenarioError",
+    "ScenarioMeta",
+    "VehicleConfig",
+    "load_scenario",
+]
+
+
+class ScenarioError(ValueError):
+    """A scenario file or override is invalid. The message is one line."""
+
+
+def _f(
+    default: Any,
+    doc: str,
+    *,
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    choices: tuple[str, ...] | None = None,
+    min_len: int | None = None,
+    allow_inf: bool = False,
+) -> Any:
+    """A dataclass field with its documentation and allowed range."""
+    meta = {
+        "doc": doc,
+        "ge": ge,
+        "gt": gt,
+        "le": le,
+        "choices": choices,
+        "min_len": min_len,
+        "allow_inf": allow_inf,
+    }
+    if isinstance(default, (list, dict)):
+        raise TypeError("use tuples for defaults")
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class ScenarioMeta:
+    """``[scenario]``: what the run is."""
+
+    name: str = _f("unnamed", "short name, used in outputs")
+    description: str = _f("", "free text")
+    seed: int = _f(0, "the one seed; every noisy component gets its own generator from it", ge=0)
+    duration_s: float = _f(120.0, "simulated time limit of a run (s)", gt=0.0)
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """``[physics]``: the integrator."""
+
+    timestep_s: float = _f(0.002, "MuJoCo time step (s)", gt=0.0, le=0.01)
+
+
+@dataclass(frozen=True)
+class PoolConfig:
+    """``[pool]``: the tank the vehicle swims in (world frame, z up, floor at z = 0)."""
+
+    size_m: tuple[float, float] = _f((14.0, 10.0), "inner length along x and width along y (m)", gt=1.5)
+    center_m: tuple[float, float] = _f((3.5, 3.8), "centre of the floor (m)")
+    depth_m: float = _f(2.0, "water depth (m); the vehicle swims at half depth", ge=1.0, le=20.0)
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """``[vehicle]``: the plant. Defaults are the paper's (PAPER.md sections 1-2, SI units)."""
+
+    m11: float = _f(57.5, "surge inertia incl. added mass (kg); 55 vehicle + 2.5 arm", gt=0.0)
+    m22: float = _f(61.3, "sway inertia incl. added mass (kg)", gt=0.0)
+    m33: float = _f(1.15, "yaw inertia incl. added inertia (kg m^2)", gt=0.0)
+    d11: float = _f(53.0, "linear surge damping (N s/m)", ge=0.0)
+    d22: float = _f(58.0, "linear sway damping (N s/m)", ge=0.0)
+    d33: float = _f(3.1, "linear yaw damping (N m s/rad)", ge=0.0)
+    radius_m: float = _f(0.3, "radius for collision checks (m), paper section 4.1", gt=0.0)
+    initial_state: tuple[float, float, float, float, float, float] = _f(
+        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0), "[x m, y m, psi rad, u m/s, v m/s, r rad/s] at reset"
+    )
+    fin_gain_n_per_hz: float | None = _f(
+        None, "thrust per fin per Hz (N/Hz); unset = the model file's", gt=0.0
+    )
+    fin_lever_arm_m: float | None = _f(
+        None, "effective lateral offset of fin thrust (m); unset = the model file's", gt=0.0
+    )
+    fin_time_constant_s: float | None = _f(
+        None, "first-order thrust build-up lag (s); unset = the model file's", gt=0.0
+    )
+    fin_max_hz: float | None = _f(None, "fin frequency limit (Hz); unset = the model file's", gt=0.0)
+
+
+@dataclass(frozen=True)
+class CurrentConfig:
+    """``[current]``: uniform water current in the world frame.
+
+    v_c(t) = velocity_mps + amplitude_mps * sin(2 pi t / period_s).
+    """
+
+    velocity_mps: tuple[float, float] = _f((0.0, 0.0), "mean current (m/s, world x and y)")
+    amplitude_mps: tuple[float, float] = _f((0.0, 0.0), "amplitude of its oscillation (m/s)")
+    period_s: float = _f(120.0, "period of the oscillation (s)", gt=0.0)
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """``[disturbance]``: tau_d(t) in the body frame (N, N, N m), PAPER.md section 2.
+
+    tau_d = amplitude * sin(frequency * t + phase) + band-limited random part.
+    """
+
+    enabled: bool = _f(True, "switch the whole disturbance on or off")
+    amplitude: tuple[float, float, float] = _f(
+        (0.5, 0.4, 0.3), "sinusoid amplitudes (N, N, N m): the paper's"
+    )
+    frequency_rad_s: tuple[float, float, float] = _f(
+        (0.075, 0.075, 0.09), "sinusoid angular frequencies (rad/s): the paper's", ge=0.0
+    )
+    phase_rad: tuple[float, float, float] = _f((0.0, 0.0, 0.0), "sinusoid phases (rad)")
+    random_std: tuple[float, float, float] = _f(
+        (0.0, 0.0, 0.0), "std of the band-limited random part (N, N, N m)", ge=0.0
+    )
+    random_bandwidth_hz: float = _f(0.1, "upper frequency of the random part (Hz)", gt=0.0)
+
+
+@dataclass(frozen=True)
+class PathConfig:
+    """``[path]``: the planner's waypoints (world frame)."""
+
+    waypoints: tuple[tuple[float, float], ...] = _f(
+        ((0.0, 0.0), (2.0, 0.0)), "at least two [x, y] points (m)", min_len=2
+    )
+    desired_speed_mps: float = _f(0.2, "desired surge speed along the path (m/s)", gt=0.0)
+    goal_tolerance_m: float = _f(0.3, "distance to the path's end that counts as reached (m)", gt=0.0)
+
+
+@dataclass(frozen=True)
+class ObstacleConfig:
+    """``[[obstacles]]``: a kinematically moved obstacle (PAPER.md sections 5 and 7).
+
+    Once active, it moves at velocity_mps + w, w ~ N(0, noise_std_mps^2) per axis,
+    redrawn every noise_interval_s.
+    """
+
+    name: str = _f("", "optional name; default obstacle_N")
+    shape: str = _f("sphere", "geometry", choices=("sphere", "cylinder"))
+    position_m: tuple[float, float] = _f((0.0, 0.0), "start position (m, world x and y)")
+    radius_m: float = _f(0.2, "physical radius (m)", gt=0.0)
+    safety_radius_m: float = _f(0.5, "expanded radius for safety checks (m), paper: 0.5", gt=0.0)
+    velocity_mps: tuple[float, float] = _f((0.0, 0.0), "mean velocity once active (m/s)")
+    noise_std_mps: float = _f(0.02, "std of the velocity noise per axis (m/s)", ge=0.0)
+    noise_interval_s: float = _f(1.0, "how often the velocity noise is redrawn (s)", gt=0.0)
+    activation_distance_m: float = _f(
+        3.0,
+        "starts moving when the vehicle centre comes this close (m); inf = from t = 0",
+        gt=0.0,
+        allow_inf=True,
+    )
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A whole scenario. ``source`` is the file it came from (for messages)."""
+
+    scenario: ScenarioMeta = field(default_factory=ScenarioMeta)
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    pool: PoolConfig = field(default_factory=PoolConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    current: CurrentConfig = field(default_factory=CurrentConfig)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    path: PathConfig = field(default_factory=PathConfig)
+    obstacles: tuple[ObstacleConfig, ...] = ()
+    source: str = "<memory>"
+
+    def obstacle_name(self, i: int) -> str:
+        """The name of obstacle i (its configured name or ``obstacle_i``)."""
+        return self.obstacles[i].name or f"obstacle_{i}"
+
+
+_SECTION_TYPES: dict[str, type] = {
+    "scenario": ScenarioMeta,
+    "physics": PhysicsConfig,
+    "pool": PoolConfig,
+    "vehicle": VehicleConfig,
+    "current": CurrentConfig,
+    "disturbance": DisturbanceConfig,
+    "path": PathConfig,
+}
+
+
+def _fail(src: str, key: str, value: Any, allowed: str) -> ScenarioError:
+    shown = value if not isinstance(value, str) else repr(value)
+    return ScenarioError(f"{src}: {key} = {shown}: {allowed}")
+
+
+def _coerce(value: Any, tp: Any, src: str, key: str) -> Any:
+    """Convert a TOML value to the annotated type, or raise ScenarioError."""
+    origin = typing.get_origin(tp)
+    if origin in (types.UnionType, typing.Union):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _coerce(value, args[0], src, key)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise _fail(src, key, value, "must be true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _fail(src, key, value, "must be an integer")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _fail(src, key, value, "must be a number")
+        if math.isnan(value):
+            raise _fail(src, key, value, "must be a number, not nan")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise _fail(src, key, value, "must be a string")
+        return value
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise _fail(src, key, value, f"must be an array ({_describe(tp)})")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], src, f"{key}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise _fail(src, key, value, f"must be an array of {len(args)} ({_describe(tp)})")
+        return tuple(
+            _coerce(v, a, src, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True))
+        )
+    raise TypeError(f"unsupported field type {tp!r}")  # a programming error, not user input
+
+
+def _describe(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"[{_describe(args[0])}, ...]"
+        return "[" + ", ".join(_describe(a) for a in args) + "]"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _scalars(value: Any) -> list[float]:
+    """Every number inside a (nested) tuple, for range checks."""
+    if isinstance(value, tuple):
+        return [x for v in value for x in _scalars(v)]
+    return [value] if isinstance(value, (int, float)) and not isinstance(value, bool) else []
+
+
+def _check_range(value: Any, meta: dict, src: str, key: str) -> None:
+    if value is None:
+        return
+    if meta["choices"] is not None and value not in meta["choices"]:
+        raise _fail(src, key, value, "must be one of " + ", ".join(repr(c) for c in meta["choices"]))
+    if meta["min_len"] is not None and len(value) < meta["min_len"]:
+        raise _fail(src, key, list(value), f"needs at least {meta['min_len']} entries")
+    for x in _scalars(value):
+        if math.isinf(x) and not (x > 0 and meta["allow_inf"]):
+            raise _fail(src, key, _show(value), "must be finite")
+        if meta["gt"] is not None and not x > meta["gt"]:
+            raise _fail(src, key, _show(value), f"must be > {meta['gt']:g}")
+        if meta["ge"] is not None and not x >= meta["ge"]:
+            raise _fail(src, key, _show(value), f"must be >= {meta['ge']:g}")
+        if meta["le"] is not None and not x <= meta["le"]:
+            raise _fail(src, key, _show(value), f"must be <= {meta['le']:g}")
+
+
+def _show(value: Any) -> Any:
+    return [_show(v) for v in value] if isinstance(value, tuple) else value
+
+
+def _build(cls: type, table: Any, src: str, prefix: str) -> Any:
+    """Build a config dataclass from a TOML table, checking keys, types and ranges."""
+    if not isinstance(table, dict):
+        raise _fail(src, prefix, table, "must be a table")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for k in table:
+        if k not in fields:
+            raise _fail(src, f"{prefix}.{k}", table[k], "unknown key; allowed: " + ", ".join(fields))
+    kwargs = {}
+    for name, f in fields.items():
+        if name not in table:
+            continue
+        key = f"{prefix}.{name}"
+        value = _coerce(table[name], hints[name], src, key)
+        _check_range(value, f.metadata, src, key)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _parse_override_value(value: Any) -> Any:
+    if not isinstance(value, str):
+        return value
+    try:
+        return tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        return value
+
+
+def _apply_override(raw: dict, dotted: str, value: Any, src: str) -> None:
+    parts = dotted.split(".")
+    if len(parts) < 2 or any(p == "" for p in parts):
+        raise _fail(src, dotted, value, "override keys look like section.key or obstacles.N.key")
+    section = parts[0]
+    if section == "obstacles":
+        obstacles = raw.setdefault("obstacles", [])
+        if len(parts) != 3 or not parts[1].isdigit():
+            raise _fail(src, dotted, value, "obstacle overrides look like obstacles.N.key")
+        idx = int(parts[1])
+        if idx >= len(obstacles):
+            raise _fail(src, dotted, value, f"the scenario has {len(obstacles)} obstacle(s)")
+        obstacles[idx][parts[2]] = _parse_override_value(value)
+        return
+    if section not in _SECTION_TYPES:
+        raise _fail(
+            src, dotted, value, "unknown section; allowed: " + ", ".join([*_SECTION_TYPES, "obstacles"])
+        )
+    if len(parts) != 2:
+        raise _fail(src, dotted, value, "override keys look like section.key")
+    table = raw.setdefault(section, {})
+    if not isinstance(table, dict):
+        raise _fail(src, section, table, "must be a table")
+    table[parts[1]] = _parse_override_value(value)
+
+
+def scenario_from_dict(raw: dict, src: str = "<memory>") -> Scenario:
+    """Validate a parsed TOML document into a :class:`Scenario`."""
+    for k in raw:
+        if k not in _SECTION_TYPES and k != "obstacles":
+            raise _fail(
+                src, k, raw[k], "unknown section; allowed: " + ", ".join([*_SECTION_TYPES, "obstacles"])
+            )
+    if "scenario" not in raw:
+        raise _fail(src, "scenario", None, "a [scenario] table with at least name is required")
+    parts = {name: _build(cls, raw.get(name, {}), src, name) for name, cls in _SECTION_TYPES.items()}
+    obstacles_raw = raw.get("obstacles", [])
+    if not isinstance(obstacles_raw, list):
+        raise _fail(src, "obstacles", obstacles_raw, "must be an array of tables [[obstacles]]")
+    obstacles = tuple(_build(ObstacleConfig, t, src, f"obstacles.{i}") for i, t in enumerate(obstacles_raw))
+    sc = Scenario(**parts, obstacles=obstacles, source=src)
+    _check_consistency(sc)
+    return sc
+
+
+def _inside_pool(pool: PoolConfig, xy: tuple[float, float], margin: float) -> bool:
+    return all(abs(xy[i] - pool.center_m[i]) <= pool.size_m[i] / 2 - margin for i in range(2))
+
+
+def _check_consistency(sc: Scenario) -> None:
+    """Checks that involve more than one key."""
+    src, pool = sc.source, sc.pool
+    start = sc.vehicle.initial_state[:2]
+    if not _inside_pool(pool, start, sc.vehicle.radius_m):
+        raise _fail(
+            src,
+            "vehicle.initial_state",
+            list(sc.vehicle.initial_state),
+            "the start must lie inside the pool [pool]",
+        )
+    for i, wp in enumerate(sc.path.waypoints):
+        if not _inside_pool(pool, wp, 0.0):
+            raise _fail(src, f"path.waypoints[{i}]", list(wp), "waypoints must lie inside the pool [pool]")
+    names = set()
+    for i, ob in enumerate(sc.obstacles):
+        if not _inside_pool(pool, ob.position_m, ob.radius_m):
+            raise _fail(
+                src,
+                f"obstacles.{i}.position_m",
+                list(ob.position_m),
+                "obstacles must start inside the pool [pool]",
+            )
+        if ob.safety_radius_m < ob.radius_m:
+            raise _fail(
+                src,
+                f"obstacles.{i}.safety_radius_m",
+                ob.safety_radius_m,
+                f"must be >= radius_m ({ob.radius_m:g})",
+            )
+        if ob.shape == "sphere" and ob.radius_m > pool.depth_m / 2:
+            raise _fail(
+                src,
+                f"obstacles.{i}.radius_m",
+                ob.radius_m,
+                "a sphere must fit under the surface at half depth",
+            )
+        name = sc.obstacle_name(i)
+        if name in names:
+            raise _fail(src, f"obstacles.{i}.name", name, "obstacle names must be unique")
+        names.add(name)
+
+
+def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
+    """Load and validate a scenario TOML file.
+
+    Args:
+        path: the TOML file.
+        overrides: ``{"section.key": value}``; string values are parsed as TOML values.
+
+    Raises:
+        ScenarioError: a missing or unreadable file, bad TOML, or an invalid key or value.
+    """
+    src = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ScenarioError(f"{src}: no such scenario file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{src}: cannot read: {exc}") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{src}: not valid TOML: {exc}") from None
+    for key, value in (overrides or {}).items():
+        _apply_override(raw, key, value, f"{src} (override)")
+    return scenario_from_dict(raw, src)

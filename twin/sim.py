@@ -1,0 +1,229 @@
+"""The digital twin: a scenario's MuJoCo world stepped with the paper's fluid forces."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from twin.fluid import Current, Disturbance, FluidModel
+from twin.obstacles import MovingObstacle
+from twin.rng import component_rng
+from twin.scenario import Scenario
+from twin.world import ARM_ACTUATORS, VEHICLE_PREFIX, World, build_world
+
+_NONE, _VEHICLE, _WALL, _OBSTACLE = 0, 1, 2, 3
+# A contact that breaks for less than this and resumes belongs to the same episode: soft
+# contacts chatter for a step or two while one body pushes another.
+CONTACT_GAP_S = 0.25
+
+
+class Twin:
+    """The physical world of one scenario.
+
+    The state follows the paper's convention: ``[x, y, psi, u, v, r]`` with
+    x, y (m) and psi (rad, counter-clockwise, not wrapped) in the world frame and
+    u, v (m/s), r (rad/s) in the body frame.
+
+    Inputs are held until changed: fin frequencies go through the fin model
+    (MuJoCo actuators with a first-order thrust lag); a body force bypasses the
+    fins and adds to whatever they produce.
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.world: World = build_world(scenario)
+        self.model = self.world.model
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._dof = tuple(int(m.joint(VEHICLE_PREFIX + j).dofadr[0]) for j in ("x", "y", "yaw"))
+        self._qadr = tuple(int(m.joint(VEHICLE_PREFIX + j).qposadr[0]) for j in ("x", "y", "yaw"))
+        self._fin_act = (
+            m.actuator(VEHICLE_PREFIX + "fin_left").id,
+            m.actuator(VEHICLE_PREFIX + "fin_right").id,
+        )
+        self._arm_act = {a: m.actuator(VEHICLE_PREFIX + a).id for a in ARM_ACTUATORS}
+        self._hull = m.body(VEHICLE_PREFIX + "hull").id
+        kind = np.zeros(m.ngeom, dtype=np.int8)
+        owner = np.full(m.ngeom, -1, dtype=np.int32)
+        kind[m.body_rootid[m.geom_bodyid] == self._hull] = _VEHICLE
+        for i, g in enumerate(self.world.wall_geom_ids):
+            kind[g], owner[g] = _WALL, i
+        for i, b in enumerate(self.world.obstacle_body_ids):
+            sel = m.geom_bodyid == b
+            kind[sel], owner[sel] = _OBSTACLE, i
+        self._geom_kind, self._geom_owner = kind, owner
+        self.reset(scenario.scenario.seed)
+
+    # ----------------------------------------------------------------- set-up
+    def reset(self, seed: int | None = None) -> None:
+        """Back to the scenario's initial state; every random stream restarts from ``seed``
+        (default: the scenario's seed)."""
+        sc = self.scenario
+        self.seed = sc.scenario.seed if seed is None else int(seed)
+        mujoco.mj_resetData(self.model, self.data)
+        d = self.data
+        x, y, psi, u, v, r = sc.vehicle.initial_state
+        ix, iy, iyaw = self._qadr
+        d.qpos[ix], d.qpos[iy], d.qpos[iyaw] = x, y, psi
+        c, s = math.cos(psi), math.sin(psi)
+        dx, dy, dyaw = self._dof
+        d.qvel[dx], d.qvel[dy], d.qvel[dyaw] = c * u - s * v, s * u + c * v, r
+        self.disturbance = Disturbance(sc.disturbance, component_rng(self.seed, "disturbance"))
+        self.current = Current(sc.current)
+        self.fluid = FluidModel(sc.vehicle, self.world.split, self.current, self.disturbance)
+        self.obstacles = [
+            MovingObstacle(ob, component_rng(self.seed, f"obstacle/{sc.obstacle_name(i)}"))
+            for i, ob in enumerate(sc.obstacles)
+        ]
+        self._f_u = 0.0
+        self._f_r = 0.0
+        self._active_pairs: set[tuple[int, int]] = set()
+        self._last_touch: dict[tuple[int, int], float] = {}
+        self.contact_counts = {"obstacles": 0, "walls": 0}
+        self.contacts_per_obstacle = [0] * len(self.obstacles)
+        self._sync_obstacles()
+        mujoco.mj_forward(self.model, self.data)
+
+    # ----------------------------------------------------------------- inputs
+    def set_body_force(self, f_u: float, f_r: float) -> None:
+        """Apply a body-frame surge force f_u (N) and yaw moment f_r (N m) directly,
+        bypassing the fins; held until changed."""
+        f_u, f_r = float(f_u), float(f_r)
+        if not (math.isfinite(f_u) and math.isfinite(f_r)):
+            raise ValueError(f"set_body_force: f_u = {f_u}, f_r = {f_r}: must be finite")
+        self._f_u, self._f_r = f_u, f_r
+
+    def set_fin_frequencies(self, left_hz: float, right_hz: float) -> None:
+        """Command the left and right ribbon-fin frequencies (Hz), clipped to +-fin_max_hz;
+        held until changed. Thrust builds up with the fin model's first-order lag."""
+        left_hz, right_hz = float(left_hz), float(right_hz)
+        if not (math.isfinite(left_hz) and math.isfinite(right_hz)):
+            raise ValueError(f"set_fin_frequencies: left = {left_hz}, right = {right_hz}: must be finite")
+        lim = self.world.fins.max_hz
+        self.data.ctrl[self._fin_act[0]] = min(max(left_hz, -lim), lim)
+        self.data.ctrl[self._fin_act[1]] = min(max(right_hz, -lim), lim)
+
+    def set_arm_targets(self, **targets: float) -> None:
+        """Position targets of the manipulator: shoulder_yaw, shoulder_pitch, elbow,
+        wrist_roll (rad) and gripper (finger opening, m). Zero is the stowed pose.
+        Values are clipped to the joint ranges."""
+        for name, value in targets.items():
+            if name not in self._arm_act:
+                raise ValueError(
+                    f"set_arm_targets: unknown joint {name!r}; allowed: {', '.join(self._arm_act)}"
+                )
+            act = self._arm_act[name]
+            lo, hi = self.model.actuator_ctrlrange[act]
+            self.data.ctrl[act] = min(max(float(value), lo), hi)
+
+    # ---------------------------------------------------------------- stepping
+    def advance(self, seconds: float) -> None:
+        """Integrate the physics for ``seconds`` (s), rounded to whole time steps."""
+        if not (seconds >= 0.0 and math.isfinite(seconds)):
+            raise ValueError(f"advance: seconds = {seconds}: must be finite and >= 0")
+        n = round(seconds / self.model.opt.timestep)
+        for _ in range(n):
+            self.step()
+
+    def step(self) -> None:
+        """One physics step: obstacles move, fluid forces are applied, MuJoCo steps."""
+        d = self.data
+        qpos, qvel, qacc, qfrc = d.qpos, d.qvel, d.qacc, d.qfrc_applied
+        dx, dy, dyaw = self._dof
+        if self.obstacles:
+            self._sync_obstacles()
+        fx, fy, mz = self.fluid.world_force(
+            d.time,
+            qpos[self._qadr[2]],
+            qvel[dx],
+            qvel[dy],
+            qvel[dyaw],
+            qacc[dx],  # the previous step's acceleration drives the added-mass remainder
+            qacc[dy],
+            self._f_u,
+            self._f_r,
+        )
+        qfrc[dx], qfrc[dy], qfrc[dyaw] = fx, fy, mz
+        mujoco.mj_step(self.model, d)
+        if d.ncon or self._active_pairs:
+            self._count_contacts()
+
+    def _sync_obstacles(self) -> None:
+        d = self.data
+        x, y = d.qpos[self._qadr[0]], d.qpos[self._qadr[1]]
+        t = d.time
+        for ob, mid in zip(self.obstacles, self.world.obstacle_mocap_ids, strict=True):
+            px, py = ob.update(t, x, y)
+            d.mocap_pos[mid, 0] = px
+            d.mocap_pos[mid, 1] = py
+
+    def _count_contacts(self) -> None:
+        """Count contact *episodes*: a vehicle-obstacle or vehicle-wall pair that touches
+        now and has not touched for CONTACT_GAP_S."""
+        d = self.data
+        kind, owner = self._geom_kind, self._geom_owner
+        now: set[tuple[int, int]] = set()
+        for g1, g2 in d.contact.geom[: d.ncon]:
+            k1, k2 = kind[g1], kind[g2]
+            if k1 == _VEHICLE and k2 in (_WALL, _OBSTACLE):
+                now.add((int(k2), int(owner[g2])))
+            elif k2 == _VEHICLE and k1 in (_WALL, _OBSTACLE):
+                now.add((int(k1), int(owner[g1])))
+        t = float(d.time)
+        for pair in now - self._active_pairs:
+            last = self._last_touch.get(pair)
+            if last is not None and t - last <= CONTACT_GAP_S:
+                continue  # the same episode, resumed after chatter
+            k, i = pair
+            if k == _OBSTACLE:
+                self.contact_counts["obstacles"] += 1
+                self.contacts_per_obstacle[i] += 1
+            else:
+                self.contact_counts["walls"] += 1
+        for pair in now:
+            self._last_touch[pair] = t
+        self._active_pairs = now
+
+    # ---------------------------------------------------------------- readouts
+    @property
+    def time(self) -> float:
+        """Simulated time (s)."""
+        return float(self.data.time)
+
+    def truth(self) -> np.ndarray:
+        """True state [x m, y m, psi rad, u m/s, v m/s, r rad/s] (paper's convention)."""
+        d = self.data
+        ix, iy, iyaw = self._qadr
+        dx, dy, dyaw = self._dof
+        psi = float(d.qpos[iyaw])
+        c, s = math.cos(psi), math.sin(psi)
+        xd, yd = float(d.qvel[dx]), float(d.qvel[dy])
+        return np.array([d.qpos[ix], d.qpos[iy], psi, c * xd + s * yd, -s * xd + c * yd, d.qvel[dyaw]])
+
+    def fin_thrusts(self) -> tuple[float, float]:
+        """Current thrust of the left and right fin (N), after the build-up lag."""
+        f = self.data.actuator_force
+        return float(f[self._fin_act[0]]), float(f[self._fin_act[1]])
+
+    def obstacle_states(self) -> np.ndarray:
+        """True obstacle states, one row each: [x m, y m, vx m/s, vy m/s] (world frame)."""
+        return np.array([[*ob.position, *ob.velocity] for ob in self.obstacles]).reshape(-1, 4)
+
+    def disturbance_now(self) -> tuple[float, float, float]:
+        """The true tau_d at the current time (N, N, N m), body frame."""
+        return self.disturbance(self.time)
+
+    def in_contact(self) -> bool:
+        """Whether the vehicle touches an obstacle or a wall right now."""
+        return bool(self._active_pairs)
+
+    def mujoco_warnings(self) -> dict[str, int]:
+        """MuJoCo's warning counters that are non-zero, by name."""
+        out = {}
+        for name, member in mujoco.mjtWarning.__members__.items():
+            idx = int(member)
+            if idx < len(self.data.warning) and self.data.warning[idx].number:
+                out[name] = int(self.data.warning[idx].number)
+        return out

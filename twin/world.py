@@ -1,0 +1,209 @@
+"""Compose the MuJoCo world of a scenario: pool + vehicle + obstacles, with MjSpec.
+
+The pool (models/pool/pool.xml) is resized to the scenario's ``[pool]``, the
+vehicle (models/ubvms/ubvms.xml) is attached at half depth under the prefix
+``ubvms/``, each obstacle becomes a mocap body, and the fin parameters and
+added-mass armatures are set from ``[vehicle]``. Everything happens in memory.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from twin.fluid import AddedMassSplit
+from twin.scenario import Scenario, ScenarioError
+
+MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+VEHICLE_XML = MODELS_DIR / "ubvms" / "ubvms.xml"
+POOL_XML = MODELS_DIR / "pool" / "pool.xml"
+VEHICLE_PREFIX = "ubvms/"
+WALL_NAMES = ("wall_east", "wall_west", "wall_north", "wall_south")
+WALL_THICKNESS_M = 0.2
+# Overhead camera: image aspect (width/height) it is framed for, and the margin around the pool.
+CAMERA_ASPECT = 4.0 / 3.0
+CAMERA_MARGIN = 1.05
+# Geom groups: 0 pool collision, 1 pool visual, 2 vehicle visual, 3 vehicle collision, 4 sites.
+OBSTACLE_GROUP = 0
+ARM_JOINTS = ("shoulder_yaw", "shoulder_pitch", "elbow", "wrist_roll")
+ARM_ACTUATORS = (*ARM_JOINTS, "gripper")
+
+
+@dataclass(frozen=True)
+class FinParams:
+    """The plant's fin model as compiled: thrust = gain * lagged frequency, at +-lever_arm."""
+
+    gain_n_per_hz: float
+    lever_arm_m: float
+    time_constant_s: float
+    max_hz: float
+
+    @property
+    def max_surge_force_n(self) -> float:
+        """f_u with both fins at max frequency (N)."""
+        return 2.0 * self.gain_n_per_hz * self.max_hz
+
+    @property
+    def max_yaw_moment_nm(self) -> float:
+        """f_r with the fins at +-max frequency (N m)."""
+        return 2.0 * self.gain_n_per_hz * self.max_hz * self.lever_arm_m
+
+
+@dataclass(frozen=True)
+class World:
+    """A compiled scenario world and the ids the twin needs."""
+
+    model: mujoco.MjModel
+    split: AddedMassSplit
+    fins: FinParams
+    vehicle_depth_m: float
+    obstacle_mocap_ids: tuple[int, ...]
+    obstacle_body_ids: tuple[int, ...]
+    wall_geom_ids: tuple[int, ...]
+
+
+def _name(local: str) -> str:
+    return VEHICLE_PREFIX + local
+
+
+def _resize_pool(spec: mujoco.MjSpec, sc: Scenario) -> None:
+    (lx, ly), (cx, cy), depth = sc.pool.size_m, sc.pool.center_m, sc.pool.depth_m
+    t = WALL_THICKNESS_M
+    floor = spec.geom("floor")
+    floor.pos = [cx, cy, 0.0]
+    floor.size = [lx / 2, ly / 2, 0.05]
+    surface = spec.geom("water_surface")
+    surface.pos = [cx, cy, depth]
+    surface.size = [lx / 2, ly / 2, 0.001]
+    hz = (depth + 0.2) / 2
+    walls = {
+        "wall_east": ([cx + lx / 2 + t / 2, cy, hz], [t / 2, ly / 2 + t, hz]),
+        "wall_west": ([cx - lx / 2 - t / 2, cy, hz], [t / 2, ly / 2 + t, hz]),
+        "wall_north": ([cx, cy + ly / 2 + t / 2, hz], [lx / 2 + t, t / 2, hz]),
+        "wall_south": ([cx, cy - ly / 2 - t / 2, hz], [lx / 2 + t, t / 2, hz]),
+    }
+    for name, (pos, size) in walls.items():
+        g = spec.geom(name)
+        g.pos, g.size = pos, size
+    cam = spec.camera("overhead")
+    fovy = cam.fovy
+    half = CAMERA_MARGIN * max(ly / 2, lx / 2 / CAMERA_ASPECT)
+    cam.pos = [cx, cy, depth / 2 + half / math.tan(math.radians(fovy) / 2)]
+    for light in ("sun", "fill"):
+        lt = spec.light(light)
+        lt.pos = [cx, cy, lt.pos[2]]
+
+
+def _set_fins(spec: mujoco.MjSpec, sc: Scenario) -> None:
+    v = sc.vehicle
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        act = spec.actuator(_name(f"fin_{side}"))
+        if v.fin_gain_n_per_hz is not None:
+            act.gainprm[0] = v.fin_gain_n_per_hz
+        if v.fin_time_constant_s is not None:
+            act.dynprm[0] = v.fin_time_constant_s
+        if v.fin_max_hz is not None:
+            act.ctrlrange = [-v.fin_max_hz, v.fin_max_hz]
+        if v.fin_lever_arm_m is not None:
+            site = spec.site(_name(f"fin_{side}"))
+            site.pos = [site.pos[0], sign * v.fin_lever_arm_m, site.pos[2]]
+
+
+def _add_obstacles(spec: mujoco.MjSpec, sc: Scenario) -> None:
+    depth = sc.pool.depth_m
+    for i, ob in enumerate(sc.obstacles):
+        name = sc.obstacle_name(i)
+        body = spec.worldbody.add_body(
+            name=name, mocap=True, pos=[ob.position_m[0], ob.position_m[1], depth / 2]
+        )
+        if ob.shape == "sphere":
+            gtype, size = mujoco.mjtGeom.mjGEOM_SPHERE, [ob.radius_m, 0.0, 0.0]
+        else:  # a vertical cylinder from the floor to the surface
+            gtype, size = mujoco.mjtGeom.mjGEOM_CYLINDER, [ob.radius_m, depth / 2, 0.0]
+        # Bit 2 (like the walls): collides with the vehicle only.
+        body.add_geom(
+            name=name,
+            type=gtype,
+            size=size,
+            contype=2,
+            conaffinity=1,
+            group=OBSTACLE_GROUP,
+            rgba=[0.85, 0.2, 0.2, 1.0],
+        )
+
+
+def build_world(sc: Scenario) -> World:
+    """Compose and compile the scenario's world.
+
+    Raises:
+        ScenarioError: the scenario's inertias are below the model's rigid-body values
+            (added mass cannot be negative).
+    """
+    spec = mujoco.MjSpec.from_file(str(POOL_XML))
+    spec.option.timestep = sc.physics.timestep_s
+    _resize_pool(spec, sc)
+    vehicle = mujoco.MjSpec.from_file(str(VEHICLE_XML))
+    depth_z = sc.pool.depth_m / 2
+    frame = spec.worldbody.add_frame(pos=[0.0, 0.0, depth_z])
+    spec.attach(vehicle, frame=frame, prefix=VEHICLE_PREFIX)
+    _set_fins(spec, sc)
+    _add_obstacles(spec, sc)
+    model = spec.compile()
+
+    split = _added_mass(model, sc)
+    ids = {j: model.joint(_name(j)).dofadr[0] for j in ("x", "y", "yaw")}
+    model.dof_armature[ids["x"]] = split.a_iso
+    model.dof_armature[ids["y"]] = split.a_iso
+    model.dof_armature[ids["yaw"]] = split.a66
+
+    fl = model.actuator(_name("fin_left"))
+    fins = FinParams(
+        gain_n_per_hz=float(fl.gainprm[0]),
+        lever_arm_m=float(abs(model.site(_name("fin_left")).pos[1])),
+        time_constant_s=float(fl.dynprm[0]),
+        max_hz=float(fl.ctrlrange[1]),
+    )
+    return World(
+        model=model,
+        split=split,
+        fins=fins,
+        vehicle_depth_m=depth_z,
+        obstacle_mocap_ids=tuple(
+            int(model.body(sc.obstacle_name(i)).mocapid[0]) for i in range(len(sc.obstacles))
+        ),
+        obstacle_body_ids=tuple(model.body(sc.obstacle_name(i)).id for i in range(len(sc.obstacles))),
+        wall_geom_ids=tuple(model.geom(w).id for w in WALL_NAMES),
+    )
+
+
+def rigid_body_inertia(model: mujoco.MjModel) -> tuple[float, float, np.ndarray]:
+    """Rigid mass (kg), yaw inertia about the hinge (kg m^2) and centre of mass (m, world) of
+    the whole vehicle in its default (stowed) configuration."""
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    hull = model.body(_name("hull")).id
+    yaw = model.joint(_name("yaw")).dofadr[0]
+    full = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, full)
+    izz = full[yaw, yaw] - model.dof_armature[yaw]
+    return float(model.body_subtreemass[hull]), float(izz), data.subtree_com[hull].copy()
+
+
+def _added_mass(model: mujoco.MjModel, sc: Scenario) -> AddedMassSplit:
+    mass, izz, _ = rigid_body_inertia(model)
+    v = sc.vehicle
+    for key, value, rigid, unit in (
+        ("m11", v.m11, mass, "kg"),
+        ("m22", v.m22, mass, "kg"),
+        ("m33", v.m33, izz, "kg m^2"),
+    ):
+        if value < rigid - 1e-9:
+            raise ScenarioError(
+                f"{sc.source}: vehicle.{key} = {value:g}: must be >= the model's rigid-body value "
+                f"{rigid:.6g} {unit}"
+            )
+    return AddedMassSplit.from_vehicle(v, mass, izz)
