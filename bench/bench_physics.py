@@ -57,7 +57,8 @@ def main() -> None:
     t_twin = _best_of(twin_run, args.repeats)
     t_bare = _best_of(bare_run, args.repeats)
     print(
-        f"scenario {sc.scenario.name}: {n} steps of {dt * 1000:g} ms ({args.seconds:g} s simulated), best of {args.repeats}"
+        f"scenario {sc.scenario.name}: {n} steps of {dt * 1000:g} ms "
+        f"({args.seconds:g} s simulated), best of {args.repeats}"
     )
     print(f"{'loop':<12}{'steps/s':>12}{'wall s':>10}{'x real time':>14}")
     for name, t in (("bare mj_step", t_bare), ("twin", t_twin)):
