@@ -83,6 +83,12 @@ class PhysicsConfig:
     """``[physics]``: the integrator."""
 
     timestep_s: float = _f(0.002, "MuJoCo time step (s)", gt=0.0, le=0.01)
+    integrator: str = _f(
+        "euler",
+        "MuJoCo integrator: euler (fast; exact to < 1 mm for the stowed arm) or rk4 (2.5x slower; "
+        "also conserves momentum while the arm moves fast)",
+        choices=("euler", "rk4"),
+    )
 
 
 @dataclass(frozen=True)
@@ -240,9 +246,13 @@ def _coerce(value: Any, tp: Any, src: str, key: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise _fail(src, key, value, "must be a number")
-        if math.isnan(value):
+        try:
+            out = float(value)
+        except OverflowError:
+            raise _fail(src, key, value, "must be a number within float range") from None
+        if math.isnan(out):
             raise _fail(src, key, value, "must be a number, not nan")
-        return float(value)
+        return out
     if tp is str:
         if not isinstance(value, str):
             raise _fail(src, key, value, "must be a string")
@@ -284,7 +294,7 @@ def _check_range(value: Any, meta: dict, src: str, key: str) -> None:
     if meta["choices"] is not None and value not in meta["choices"]:
         raise _fail(src, key, value, "must be one of " + ", ".join(repr(c) for c in meta["choices"]))
     if meta["min_len"] is not None and len(value) < meta["min_len"]:
-        raise _fail(src, key, list(value), f"needs at least {meta['min_len']} entries")
+        raise _fail(src, key, _show(value), f"needs at least {meta['min_len']} entries")
     for x in _scalars(value):
         if math.isinf(x) and not (x > 0 and meta["allow_inf"]):
             raise _fail(src, key, _show(value), "must be finite")
@@ -336,8 +346,10 @@ def _apply_override(raw: dict, dotted: str, value: Any, src: str) -> None:
     section = parts[0]
     if section == "obstacles":
         obstacles = raw.setdefault("obstacles", [])
-        if len(parts) != 3 or not parts[1].isdigit():
+        if len(parts) != 3 or not (parts[1].isascii() and parts[1].isdigit()):
             raise _fail(src, dotted, value, "obstacle overrides look like obstacles.N.key")
+        if not isinstance(obstacles, list) or not all(isinstance(o, dict) for o in obstacles):
+            raise _fail(src, "obstacles", obstacles, "must be an array of tables [[obstacles]]")
         idx = int(parts[1])
         if idx >= len(obstacles):
             raise _fail(src, dotted, value, f"the scenario has {len(obstacles)} obstacle(s)")

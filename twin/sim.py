@@ -15,8 +15,9 @@ from twin.world import ARM_ACTUATORS, VEHICLE_PREFIX, World, build_world
 
 _NONE, _VEHICLE, _WALL, _OBSTACLE = 0, 1, 2, 3
 # A contact that breaks for less than this and resumes belongs to the same episode: soft
-# contacts chatter for a step or two while one body pushes another.
-CONTACT_GAP_S = 0.25
+# contacts chatter while one body pushes another, and a hull driven into a wall at 0.33 m/s
+# rebounds and touches again 0.27 s later (measured).
+CONTACT_GAP_S = 1.0
 
 
 class Twin:
@@ -128,12 +129,10 @@ class Twin:
             self.step()
 
     def step(self) -> None:
-        """One physics step: obstacles move, fluid forces are applied, MuJoCo steps."""
+        """One physics step: fluid forces are applied, MuJoCo steps, obstacles move on."""
         d = self.data
         qpos, qvel, qacc, qfrc = d.qpos, d.qvel, d.qacc, d.qfrc_applied
         dx, dy, dyaw = self._dof
-        if self.obstacles:
-            self._sync_obstacles()
         fx, fy, mz = self.fluid.world_force(
             d.time,
             qpos[self._qadr[2]],
@@ -149,6 +148,9 @@ class Twin:
         mujoco.mj_step(self.model, d)
         if d.ncon or self._active_pairs:
             self._count_contacts()
+        if self.obstacles:
+            # Positions for the new time: what obstacle_states() reports and the next step uses.
+            self._sync_obstacles()
 
     def _sync_obstacles(self) -> None:
         d = self.data

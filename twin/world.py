@@ -29,6 +29,10 @@ CAMERA_ASPECT = 4.0 / 3.0
 CAMERA_MARGIN = 1.05
 # Geom groups: 0 pool collision, 1 pool visual, 2 vehicle visual, 3 vehicle collision, 4 sites.
 OBSTACLE_GROUP = 0
+INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER, "rk4": mujoco.mjtIntegrator.mjINT_RK4}
+# Obstacle bodies and geoms are named OBSTACLE_PREFIX + the scenario's name, so that no
+# obstacle name can clash with the pool's or the vehicle's.
+OBSTACLE_PREFIX = "obstacle/"
 ARM_JOINTS = ("shoulder_yaw", "shoulder_pitch", "elbow", "wrist_roll")
 ARM_ACTUATORS = (*ARM_JOINTS, "gripper")
 
@@ -116,7 +120,7 @@ def _set_fins(spec: mujoco.MjSpec, sc: Scenario) -> None:
 def _add_obstacles(spec: mujoco.MjSpec, sc: Scenario) -> None:
     depth = sc.pool.depth_m
     for i, ob in enumerate(sc.obstacles):
-        name = sc.obstacle_name(i)
+        name = OBSTACLE_PREFIX + sc.obstacle_name(i)
         body = spec.worldbody.add_body(
             name=name, mocap=True, pos=[ob.position_m[0], ob.position_m[1], depth / 2]
         )
@@ -145,6 +149,7 @@ def build_world(sc: Scenario) -> World:
     """
     spec = mujoco.MjSpec.from_file(str(POOL_XML))
     spec.option.timestep = sc.physics.timestep_s
+    spec.option.integrator = INTEGRATORS[sc.physics.integrator]
     _resize_pool(spec, sc)
     vehicle = mujoco.MjSpec.from_file(str(VEHICLE_XML))
     depth_z = sc.pool.depth_m / 2
@@ -160,6 +165,7 @@ def build_world(sc: Scenario) -> World:
     model.dof_armature[ids["y"]] = split.a_iso
     model.dof_armature[ids["yaw"]] = split.a66
 
+    obstacle_bodies = [OBSTACLE_PREFIX + sc.obstacle_name(i) for i in range(len(sc.obstacles))]
     fl = model.actuator(_name("fin_left"))
     fins = FinParams(
         gain_n_per_hz=float(fl.gainprm[0]),
@@ -172,10 +178,8 @@ def build_world(sc: Scenario) -> World:
         split=split,
         fins=fins,
         vehicle_depth_m=depth_z,
-        obstacle_mocap_ids=tuple(
-            int(model.body(sc.obstacle_name(i)).mocapid[0]) for i in range(len(sc.obstacles))
-        ),
-        obstacle_body_ids=tuple(model.body(sc.obstacle_name(i)).id for i in range(len(sc.obstacles))),
+        obstacle_mocap_ids=tuple(int(model.body(b).mocapid[0]) for b in obstacle_bodies),
+        obstacle_body_ids=tuple(model.body(b).id for b in obstacle_bodies),
         wall_geom_ids=tuple(model.geom(w).id for w in WALL_NAMES),
     )
 

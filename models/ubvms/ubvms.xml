@@ -23,7 +23,7 @@
       </default>
       <default class="arm">
         <joint damping="0.6" armature="0.002"/>
-        <position kp="30" inheritrange="1"/>
+        <position kp="30" inheritrange="1" timeconst="0.5"/>
       </default>
       <default class="finger">
         <joint type="slide" axis="0 1 0" range="0 0.03" damping="2" armature="0.001"/>

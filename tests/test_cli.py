@@ -1,0 +1,35 @@
+"""The ``twin`` command, run as a user runs it: a subprocess."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from conftest import ROOT
+
+
+def twin(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "twin.cli", *args], capture_output=True, text=True, cwd=ROOT, timeout=120
+    )
+
+
+def test_drive_prints_where_the_vehicle_went() -> None:
+    res = twin("drive", "scenarios/paper_curve_1obs.toml", "--seconds", "10", "--fins", "20", "20")
+    assert res.returncode == 0, res.stderr
+    end = next(line for line in res.stdout.splitlines() if line.startswith("end"))
+    x = float(end.split()[2])
+    assert 3.0 < x < 4.3  # at most 0.43 m/s for 10 s, less the build-up
+
+
+def test_drive_bad_input_exits_2_with_one_line() -> None:
+    for args in (
+        ("drive", "scenarios/missing.toml"),
+        ("drive", "scenarios/pool_line.toml", "--set", "vehicle.d11=-3"),
+        ("drive", "scenarios/pool_line.toml", "--set", "vehicle.bogus=1"),
+        ("drive", "scenarios/pool_line.toml", "--set", "novalue"),
+    ):
+        res = twin(*args)
+        assert res.returncode == 2, (args, res.stderr)
+        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert res.stdout == ""
