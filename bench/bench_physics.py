@@ -32,9 +32,10 @@ def main() -> None:
     parser.add_argument("scenario", nargs="?", default="scenarios/paper_curve_3obs.toml")
     parser.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per repeat")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--integrator", choices=("euler", "rk4"), default="euler")
     args = parser.parse_args()
 
-    sc = load_scenario(args.scenario)
+    sc = load_scenario(args.scenario, {"physics.integrator": args.integrator})
     tw = Twin(sc)
     dt = sc.physics.timestep_s
     n = round(args.seconds / dt)
@@ -58,7 +59,7 @@ def main() -> None:
     t_bare = _best_of(bare_run, args.repeats)
     print(
         f"scenario {sc.scenario.name}: {n} steps of {dt * 1000:g} ms "
-        f"({args.seconds:g} s simulated), best of {args.repeats}"
+        f"({args.seconds:g} s simulated), {args.integrator}, best of {args.repeats}"
     )
     print(f"{'loop':<12}{'steps/s':>12}{'wall s':>10}{'x real time':>14}")
     for name, t in (("bare mj_step", t_bare), ("twin", t_twin)):
