@@ -195,6 +195,76 @@ class ObstacleConfig:
 
 
 @dataclass(frozen=True)
+class ControllerConfig:
+    """``[controller]``: the paper's stack (PAPER.md sections 3-6). Model and fin values left
+    unset are the plant's, so a model mismatch is always a deliberate setting."""
+
+    use_eso: bool = _f(
+        True, "feed ESO velocities and disturbances to the NMPC (off: differentiated pose, no d)"
+    )
+    use_prior: bool = _f(True, "predict obstacles over the horizon with the KF velocity (off: hold them)")
+    solver: str = _f("ipopt", "NLP solver: the paper's IPOPT", choices=("ipopt",))
+    ts_s: float = _f(0.2, "control period Ts (s)", gt=0.0)
+    np: int = _f(25, "prediction horizon Np (stages)", ge=1)
+    nc: int = _f(1, "free input moves Nc (1 = the paper's move blocking)", ge=1)
+    qx: tuple[float, float, float, float, float, float] = _f(
+        (55.0, 55.0, 5.0, 1.0, 800.0, 5.0), "state error weights [x, y, psi, u, v, r]", ge=0.0
+    )
+    qu: tuple[float, float] = _f((10.0, 25.0), "input increment weights [f_u, f_r]", ge=0.0)
+    q_c: float = _f(300.0, "collision weight at the obstacle's current estimate, per stage", ge=0.0)
+    q_cp: float = _f(300.0, "collision weight at its predicted position, per stage", ge=0.0)
+    k: float = _f(10.0, "logistic sharpness of the collision cost (1/m)", gt=0.0)
+    r_th_m: float = _f(1.0, "base safety radius r_th (m)", gt=0.0)
+    r_th_growth: float = _f(10.0, "r_th,i = r_th + growth * delta_i (paper: 10)", ge=0.0)
+    eso_gains: str = _f(
+        "bandwidth", "ESO gains: printed (the paper's l1..l9) or bandwidth", choices=("printed", "bandwidth")
+    )
+    eso_bandwidth_rad_s: tuple[float, float, float] = _f(
+        (1.2, 0.8, 0.8), "ESO bandwidths [yaw, surge, sway] (rad/s) for eso_gains = bandwidth", gt=0.0
+    )
+    eso_lambda: float = _f(1.0, "tanh slope lambda of the ESOs", gt=0.0)
+    kf_accel_std: float = _f(0.02, "KF white-acceleration process noise (m/s^2)", gt=0.0)
+    kf_meas_std_m: float = _f(0.05, "KF position measurement noise (m)", gt=0.0)
+    m11: float | None = _f(None, "model surge inertia (kg); unset = the plant's", gt=0.0)
+    m22: float | None = _f(None, "model sway inertia (kg); unset = the plant's", gt=0.0)
+    m33: float | None = _f(None, "model yaw inertia (kg m^2); unset = the plant's", gt=0.0)
+    d11: float | None = _f(None, "model surge damping (N s/m); unset = the plant's", ge=0.0)
+    d22: float | None = _f(None, "model sway damping (N s/m); unset = the plant's", ge=0.0)
+    d33: float | None = _f(None, "model yaw damping (N m s/rad); unset = the plant's", ge=0.0)
+    fin_gain_n_per_hz: float | None = _f(None, "believed fin gain (N/Hz); unset = the plant's", gt=0.0)
+    fin_lever_arm_m: float | None = _f(None, "believed fin lever arm (m); unset = the plant's", gt=0.0)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """``[sensors.camera]``: the overhead pose camera."""
+
+    mode: str = _f("ideal", "ideal: truth + Gaussian noise at the frame rate", choices=("ideal",))
+    rate_hz: float = _f(50.0, "frame rate (Hz)", gt=0.0, le=500.0)
+    noise_std: tuple[float, float, float] = _f(
+        (0.002, 0.002, 0.0035), "pose noise std [x m, y m, psi rad]", ge=0.0
+    )
+
+
+@dataclass(frozen=True)
+class SonarConfig:
+    """``[sensors.sonar]``: the obstacle sonar."""
+
+    mode: str = _f("ideal", "ideal: true obstacle positions + noise, once per scan", choices=("ideal",))
+    scan_period_s: float = _f(2.0, "time between obstacle deliveries (s)", gt=0.0)
+    noise_std_m: float = _f(0.05, "position noise std per axis (m)", ge=0.0)
+    range_m: float = _f(8.0, "obstacles farther than this are not reported (m)", gt=0.0)
+
+
+@dataclass(frozen=True)
+class SensorsConfig:
+    """``[sensors]``: what the controller is told."""
+
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    sonar: SonarConfig = field(default_factory=SonarConfig)
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole scenario. ``source`` is the file it came from (for messages)."""
 
@@ -205,6 +275,8 @@ class Scenario:
     current: CurrentConfig = field(default_factory=CurrentConfig)
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     path: PathConfig = field(default_factory=PathConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    sensors: SensorsConfig = field(default_factory=SensorsConfig)
     obstacles: tuple[ObstacleConfig, ...] = ()
     source: str = "<memory>"
 
@@ -221,6 +293,8 @@ _SECTION_TYPES: dict[str, type] = {
     "current": CurrentConfig,
     "disturbance": DisturbanceConfig,
     "path": PathConfig,
+    "controller": ControllerConfig,
+    "sensors": SensorsConfig,
 }
 
 
@@ -268,6 +342,8 @@ def _coerce(value: Any, tp: Any, src: str, key: str) -> Any:
         return tuple(
             _coerce(v, a, src, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True))
         )
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, src, key)
     raise TypeError(f"unsupported field type {tp!r}")  # a programming error, not user input
 
 
@@ -325,7 +401,8 @@ def _build(cls: type, table: Any, src: str, prefix: str) -> Any:
             continue
         key = f"{prefix}.{name}"
         value = _coerce(table[name], hints[name], src, key)
-        _check_range(value, f.metadata, src, key)
+        if f.metadata:  # nested tables carry no range
+            _check_range(value, f.metadata, src, key)
         kwargs[name] = value
     return cls(**kwargs)
 
@@ -359,12 +436,20 @@ def _apply_override(raw: dict, dotted: str, value: Any, src: str) -> None:
         raise _fail(
             src, dotted, value, "unknown section; allowed: " + ", ".join([*_SECTION_TYPES, "obstacles"])
         )
-    if len(parts) != 2:
-        raise _fail(src, dotted, value, "override keys look like section.key")
-    table = raw.setdefault(section, {})
-    if not isinstance(table, dict):
-        raise _fail(src, section, table, "must be a table")
-    table[parts[1]] = _parse_override_value(value)
+    cls: Any = _SECTION_TYPES[section]
+    for part in parts[1:-1]:  # intermediate parts must name nested tables, e.g. sensors.camera
+        hint = typing.get_type_hints(cls).get(part)
+        if hint is None or not dataclasses.is_dataclass(hint):
+            raise _fail(src, dotted, value, "override keys look like section.key (or section.table.key)")
+        cls = hint
+    if dataclasses.is_dataclass(typing.get_type_hints(cls).get(parts[-1])):
+        raise _fail(src, dotted, value, "names a table; override one of its keys")
+    table = raw
+    for depth, part in enumerate(parts[:-1]):
+        table = table.setdefault(part, {})
+        if not isinstance(table, dict):
+            raise _fail(src, ".".join(parts[: depth + 1]), table, "must be a table")
+    table[parts[-1]] = _parse_override_value(value)
 
 
 def scenario_from_dict(raw: dict, src: str = "<memory>") -> Scenario:

@@ -1,0 +1,247 @@
+"""Path guidance: the reference the NMPC tracks (PAPER.md section 3, "Reference").
+
+The planner's waypoints are joined by a natural cubic spline in x and y over the chord-length
+parameter, then resampled into equal-arc-length segments. The vehicle takes the closest path point
+as its target and the reference advances along the path from there over the horizon; the yaw
+reference is the tangent angle.
+
+Beyond the last waypoint the path continues as a straight extension along the end tangent
+(PAPER.md section 7): a horizon that ends at the goal makes the NMPC slow down and hover there, so
+the reference must run past the end, and the goal test accepts having passed it.
+
+Units: metres for positions and arc lengths, radians for angles.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+# Consecutive waypoints closer than this would give a zero chord, i.e. a repeated knot of the
+# chord-length parameter, which the spline cannot represent.
+_MIN_CHORD_M = 1e-6
+# Dense sampling step for the arc-length table. 1 mm keeps the trapezoidal arc length and the
+# linear s -> t inversion far below a millimetre of error on vehicle-sized curvature.
+_DENSE_STEP_M = 1e-3
+_MIN_DENSE_PER_CHORD = 64
+
+
+def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
+    """Wrap angle(s) (rad) to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+class SplinePath:
+    """A natural cubic spline through waypoints, parameterised by arc length, with a straight tail.
+
+    Arc length s (m) runs from 0 at the first waypoint to ``length`` at the last one and on to
+    ``length + extension_m`` along the straight extension.
+    """
+
+    length: float  # arc length of the path proper (m), without the extension
+
+    def __init__(
+        self,
+        waypoints: Sequence[tuple[float, float]],
+        segment_length_m: float = 0.02,
+        extension_m: float = 5.0,
+    ) -> None:
+        """Build the path.
+
+        Args:
+            waypoints: (x, y) points (m) the path passes through, in order; at least 2, no two
+                consecutive ones equal.
+            segment_length_m: target length (m) of the equal-arc-length segments used by
+                ``closest``; the actual length divides the path into a whole number of segments.
+            extension_m: length (m) of the straight continuation beyond the last waypoint.
+
+        Raises:
+            ValueError: for fewer than 2 waypoints, non-finite or malformed waypoints, repeated
+                consecutive waypoints, or non-positive segment length / negative extension.
+        """
+        try:
+            wp = np.asarray(waypoints, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"waypoints must be a sequence of (x, y) pairs: {exc}") from exc
+        if wp.ndim != 2 or wp.shape[1] != 2:
+            raise ValueError(f"waypoints must be a sequence of (x, y) pairs, got an array of shape {wp.shape}")
+        if wp.shape[0] < 2:
+            raise ValueError(f"a path needs at least 2 waypoints, got {wp.shape[0]}")
+        if not np.all(np.isfinite(wp)):
+            raise ValueError("waypoints must be finite")
+        if not segment_length_m > 0.0:
+            raise ValueError(f"segment_length_m must be positive, got {segment_length_m}")
+        if not extension_m >= 0.0:
+            raise ValueError(f"extension_m must be non-negative, got {extension_m}")
+        chords = np.hypot(*np.diff(wp, axis=0).T)
+        repeated = np.flatnonzero(chords < _MIN_CHORD_M)
+        if repeated.size:
+            i = int(repeated[0])
+            raise ValueError(
+                f"waypoints {i} and {i + 1} coincide ({tuple(wp[i])}); consecutive waypoints must differ"
+            )
+
+        # Chord-length parameter: t advances by the straight distance between waypoints, so t is
+        # close to arc length and the spline does not overshoot where waypoints are unevenly spaced.
+        knots = np.concatenate(([0.0], np.cumsum(chords)))
+        # Natural ends (zero curvature at both ends); with 2 waypoints this is the straight line.
+        self._spline = CubicSpline(knots, wp, axis=0, bc_type="natural")
+        self._d_spline = self._spline.derivative()
+
+        # Arc length by dense sampling: s(t) = integral |r'(t)| dt, trapezoidal on a ~1 mm grid,
+        # each chord interval sampled separately so the knots are on the grid.
+        pieces = []
+        for t0, t1, chord in zip(knots[:-1], knots[1:], chords, strict=True):
+            m = max(_MIN_DENSE_PER_CHORD, math.ceil(chord / _DENSE_STEP_M))
+            pieces.append(np.linspace(t0, t1, m, endpoint=False))
+        t_dense = np.concatenate([*pieces, knots[-1:]])
+        d_dense = self._d_spline(t_dense)
+        speed = np.hypot(d_dense[:, 0], d_dense[:, 1])
+        s_dense = np.concatenate(([0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(t_dense))))
+        self._t_dense = t_dense
+        self._s_dense = s_dense
+        # Unwrapped tangent angle along the path: the branch of 2 pi that makes psi continuous.
+        self._psi_dense = np.unwrap(np.arctan2(d_dense[:, 1], d_dense[:, 0]))
+        self.length = float(s_dense[-1])
+
+        # End point and end tangent define the straight extension.
+        self._end = wp[-1].copy()
+        self._end_psi = float(self._psi_dense[-1])
+        self._end_dir = np.array([math.cos(self._end_psi), math.sin(self._end_psi)])
+        self._extension = float(extension_m)
+        self._s_max = self.length + self._extension
+
+        # Equal-arc-length resampling: a whole number of segments of about segment_length_m.
+        n_seg = max(1, round(self.length / segment_length_m))
+        s_pts = np.linspace(0.0, self.length, n_seg + 1)
+        if self._extension > 0.0:
+            ds = self.length / n_seg
+            n_ext = max(1, math.ceil(self._extension / ds))
+            s_pts = np.concatenate((s_pts, np.linspace(self.length, self._s_max, n_ext + 1)[1:]))
+        x_pts, y_pts, _ = self._eval(s_pts)
+        self._s = s_pts  # arc length of each resampled point (m)
+        self._xy = np.column_stack((x_pts, y_pts))  # resampled points (m)
+        self._seg = np.diff(self._xy, axis=0)  # segment vectors (m)
+        self._seg_len2 = np.einsum("ij,ij->i", self._seg, self._seg)  # squared segment lengths (m^2)
+
+    def _eval(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vectorised (x, y, psi) at arc lengths s (m), s clipped to [0, length + extension].
+
+        psi (rad) is continuous along the path (unwrapped), not wrapped to [-pi, pi).
+        """
+        s = np.clip(np.asarray(s, dtype=float), 0.0, self._s_max)
+        on_path = s <= self.length
+        x = np.empty_like(s)
+        y = np.empty_like(s)
+        psi = np.empty_like(s)
+
+        sp = s[on_path]
+        # Invert s(t) on the dense table, then evaluate the spline itself (not the polyline) so
+        # the reference passes exactly through the waypoints.
+        t = np.interp(sp, self._s_dense, self._t_dense)
+        xy = self._spline(t)
+        d = self._d_spline(t)
+        x[on_path] = xy[..., 0]
+        y[on_path] = xy[..., 1]
+        # Exact tangent from the derivative, put on the 2 pi branch of the unwrapped table so psi
+        # stays continuous however coarsely it is sampled.
+        psi_table = np.interp(sp, self._s_dense, self._psi_dense)
+        psi[on_path] = psi_table + _wrap(np.arctan2(d[..., 1], d[..., 0]) - psi_table)
+
+        beyond = s[~on_path] - self.length
+        x[~on_path] = self._end[0] + beyond * self._end_dir[0]
+        y[~on_path] = self._end[1] + beyond * self._end_dir[1]
+        psi[~on_path] = self._end_psi
+        return x, y, psi
+
+    def point(self, s: float) -> tuple[float, float, float]:
+        """Path point at arc length s (m), clipped to [0, length + extension].
+
+        Returns:
+            (x, y, psi_ref): position (m) and tangent angle (rad, wrapped to [-pi, pi)).
+        """
+        x, y, psi = self._eval(np.array([s]))
+        return float(x[0]), float(y[0]), float(_wrap(psi[0]))
+
+    def closest(
+        self, x: float, y: float, s_hint: float | None = None, window_m: float = 2.0
+    ) -> tuple[float, float]:
+        """Closest path point (extension included) to (x, y) (m).
+
+        Args:
+            x, y: query position (m).
+            s_hint: arc length (m) near which to search, e.g. the previous closest point. A path
+                that comes back near itself has several local minima; searching only within the
+                window keeps the target on the branch the vehicle is on. None searches globally.
+            window_m: half-width (m) of the search window around s_hint.
+
+        Returns:
+            (s, e): arc length (m) of the closest point, and the signed cross-track error (m):
+            the offset of (x, y) perpendicular to the path tangent at s, positive when the point is
+            left of the path direction. Before the start (s = 0) only the lateral part counts.
+        """
+        if s_hint is None:
+            lo, hi = 0.0, self._s_max
+        else:
+            if not window_m >= 0.0:
+                raise ValueError(f"window_m must be non-negative, got {window_m}")
+            lo = min(max(s_hint - window_m, 0.0), self._s_max)
+            hi = min(max(s_hint + window_m, 0.0), self._s_max)
+
+        # Segments overlapping [lo, hi]; segment i runs from self._s[i] to self._s[i + 1].
+        i0 = min(max(int(np.searchsorted(self._s, lo, side="right")) - 1, 0), len(self._s) - 2)
+        i1 = min(int(np.searchsorted(self._s, hi, side="left")), len(self._s) - 1)
+        i1 = max(i1, i0 + 1)
+        a = self._xy[i0:i1]
+        seg = self._seg[i0:i1]
+        s_a = self._s[i0:i1]
+        s_len = self._s[i0 + 1 : i1 + 1] - s_a
+
+        # Projection parameter on each segment, limited to the part of it inside the window.
+        p = np.array([x, y], dtype=float)
+        tau = np.einsum("ij,ij->i", p - a, seg) / self._seg_len2[i0:i1]
+        tau_lo = np.clip((lo - s_a) / s_len, 0.0, 1.0)
+        tau_hi = np.clip((hi - s_a) / s_len, 0.0, 1.0)
+        tau = np.clip(tau, tau_lo, tau_hi)
+        foot = a + tau[:, None] * seg
+        dist2 = np.einsum("ij,ij->i", p - foot, p - foot)
+        k = int(np.argmin(dist2))
+
+        s = float(s_a[k] + tau[k] * s_len[k])
+        # Sign (and lateral part) from the path tangent at s: cross(tangent, p - foot).
+        _, _, psi = self._eval(np.array([s]))
+        rel = p - foot[k]
+        e = float(math.cos(psi[0]) * rel[1] - math.sin(psi[0]) * rel[0])
+        return s, e
+
+    def reference(self, s0: float, n: int, ds: float, psi_near: float = 0.0) -> np.ndarray:
+        """Horizon reference ahead of arc length s0 (m).
+
+        Args:
+            s0: arc length (m) of the current target (the closest point).
+            n: number of horizon stages.
+            ds: arc-length advance (m) per stage, e.g. desired surge speed times the NMPC step.
+            psi_near: heading (rad) the first row's psi is brought within pi of, e.g. the
+                vehicle's unwrapped heading, so the two can be subtracted directly.
+
+        Returns:
+            (n, 3) array of [x (m), y (m), psi (rad)] at s0 + k*ds, k = 1..n (clipped to the end of
+            the extension); psi continuous along the horizon (no 2 pi jumps).
+        """
+        s = s0 + ds * np.arange(1, n + 1)
+        x, y, psi = self._eval(s)
+        if n > 0:
+            psi = psi + 2.0 * np.pi * np.round((psi_near - psi[0]) / (2.0 * np.pi))
+        return np.column_stack((x, y, psi))
+
+    def reached_end(self, x: float, y: float, s: float, tolerance_m: float) -> bool:
+        """Goal test: True within tolerance_m (m) of the end point, or once s (m) has passed the end.
+
+        Accepting a passed end matters: a vehicle a little off the path may never come within
+        the tolerance of the end point, and with the extended reference it keeps going.
+        """
+        near = math.hypot(x - float(self._end[0]), y - float(self._end[1])) <= tolerance_m
+        return bool(near or s >= self.length)
