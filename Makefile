@@ -19,7 +19,7 @@ $(VENV)/.installed-test: $(BIN)/python pyproject.toml
 	touch $@ $(VENV)/.installed
 
 demo: $(VENV)/.installed
-	$(BIN)/twin drive scenarios/paper_curve_1obs.toml
+	$(BIN)/twin run scenarios/paper_curve_1obs.toml --out runs/paper_curve_1obs
 
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .

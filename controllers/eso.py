@@ -173,9 +173,7 @@ class ExtendedStateObserver:
         self._integrate(f_u, f_r, dt, meas=None)
         self._t_since += dt
 
-    def _integrate(
-        self, f_u: float, f_r: float, dt: float, meas: tuple[float, float, float] | None
-    ) -> None:
+    def _integrate(self, f_u: float, f_r: float, dt: float, meas: tuple[float, float, float] | None) -> None:
         """Explicit Euler sub-steps over dt; ``meas`` = rates (rad/s, m/s, m/s) of the linearly
         interpolated measured heading, zeta and chi since the last measurement, or None to coast."""
         p, g = self.params, self.gains

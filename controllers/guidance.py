@@ -66,8 +66,12 @@ class SplinePath:
             wp = np.asarray(waypoints, dtype=float)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"waypoints must be a sequence of (x, y) pairs: {exc}") from exc
+        if wp.size == 0:
+            wp = wp.reshape(0, 2)  # an empty list is "too few waypoints", not a shape error
         if wp.ndim != 2 or wp.shape[1] != 2:
-            raise ValueError(f"waypoints must be a sequence of (x, y) pairs, got an array of shape {wp.shape}")
+            raise ValueError(
+                f"waypoints must be a sequence of (x, y) pairs, got an array of shape {wp.shape}"
+            )
         if wp.shape[0] < 2:
             raise ValueError(f"a path needs at least 2 waypoints, got {wp.shape[0]}")
         if not np.all(np.isfinite(wp)):

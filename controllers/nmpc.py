@@ -110,7 +110,9 @@ class Nmpc:
             cost += ca.bilin(Qu, du, du)
             prev = U[:, j]
         a, t_max = fins.lever_arm_m, fins.max_thrust_n
-        g = ca.vertcat(*[ca.vertcat(U[0, j] / 2 - U[1, j] / (2 * a), U[0, j] / 2 + U[1, j] / (2 * a)) for j in range(nc)])
+        g = ca.vertcat(
+            *[ca.vertcat(U[0, j] / 2 - U[1, j] / (2 * a), U[0, j] / 2 + U[1, j] / (2 * a)) for j in range(nc)]
+        )
         self._lbg = np.full(2 * nc, -t_max)
         self._ubg = np.full(2 * nc, t_max)
         self._lbx = np.tile([-2 * t_max, -2 * a * t_max], nc)
@@ -163,7 +165,9 @@ class Nmpc:
         n, mmax = cfg.horizon, cfg.max_obstacles
         m = len(obstacles_now)
         if m > mmax:
-            raise ValueError(f"{m} obstacles tracked but the NMPC has {mmax} slots (controller.max_obstacles)")
+            raise ValueError(
+                f"{m} obstacles tracked but the NMPC has {mmax} slots (controller.max_obstacles)"
+            )
         o_now = np.full((2, mmax), 1e3)  # unused slots far away, weight 0
         o_pre = np.full((2, mmax * n), 1e3)
         rth = np.ones(mmax)

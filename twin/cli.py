@@ -1,18 +1,25 @@
 """The ``twin`` command.
 
+    twin run SCENARIO.toml [--out DIR] [--seed N] [--set key=value ...]
     twin drive SCENARIO.toml [--seconds S] [--fins LEFT RIGHT] [--seed N] [--set key=value ...]
 
-``drive`` is an open-loop drive: it holds the given fin frequencies and
-prints where the vehicle went. Exit codes: 0 done, 2 bad input, 1 internal error.
+``run`` runs the paper's closed loop headless and writes DIR/summary.json and
+DIR/timeseries.csv. ``drive`` is an open-loop drive: it holds the given fin
+frequencies and prints where the vehicle went. Exit codes: 0 after a completed
+run whatever its outcome, 2 bad input (one line), 1 internal error.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
 import sys
+import tempfile
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from twin.scenario import ScenarioError, load_scenario
 
@@ -51,9 +58,60 @@ def _cmd_drive(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_atomic(path: Path, text: str) -> None:
+    """Write via a temporary file and rename, so a crash never leaves a half-written file."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from twin.loop import ClosedLoop, terminal_progress
+
+    sc = load_scenario(args.scenario, _parse_sets(args.set))
+    out = Path(args.out) if args.out else Path("runs") / sc.scenario.name
+    if out.exists() and not out.is_dir():
+        raise ScenarioError(f"--out {out}: exists and is not a directory")
+    loop = ClosedLoop(sc, seed=args.seed)
+    progress = terminal_progress if sys.stderr.isatty() else None
+    result = loop.run(progress)
+    if progress is not None:
+        sys.stderr.write("\n")
+    out.mkdir(parents=True, exist_ok=True)
+    header = ",".join(result.columns)
+    lines = [header] + [",".join(f"{v:.6g}" for v in row) for row in result.rows]
+    _write_atomic(out / "timeseries.csv", "\n".join(lines) + "\n")
+    _write_atomic(out / "summary.json", json.dumps(result.summary, indent=2) + "\n")
+    s = result.summary
+    clearance = "n/a" if s["clearance_m"] is None else f"{s['clearance_m']:.3f} m"
+    print(
+        f"{s['scenario']} seed {s['seed']}: success={s['success']} reached_goal={s['reached_goal']} "
+        f"collisions={s['collisions']} contacts={s['contacts']} clearance={clearance} "
+        f"cross_track_mean={s['cross_track_m']['mean']:.3f} m nmpc_median={s['nmpc_ms']['median']:.1f} ms "
+        f"failures={s['nmpc_failures']} sim={s['sim_s']:.1f} s realtime={s['realtime_factor']:.0f}x -> {out}"
+    )
+    return 0
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error and exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="twin", description="UBVMS digital twin")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="twin", description="UBVMS digital twin")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    run = sub.add_parser("run", help="run the closed loop headless")
+    run.add_argument("scenario", help="scenario TOML file")
+    run.add_argument("--out", default=None, help="output directory (default runs/<scenario name>)")
+    run.add_argument("--seed", type=int, default=None, help="seed (default: the scenario's)")
+    run.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key"
+    )
+    run.set_defaults(func=_cmd_run)
     drive = sub.add_parser("drive", help="open-loop drive at fixed fin frequencies")
     drive.add_argument("scenario", help="scenario TOML file")
     drive.add_argument("--seconds", type=float, default=20.0, help="simulated seconds (default 20)")

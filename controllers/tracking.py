@@ -1,0 +1,242 @@
+"""Obstacle tracking: one constant-velocity Kalman filter per obstacle (PAPER.md section 5, eq. 12-17).
+
+Each filter is *predicted* every control cycle and *updated* only when a sonar scan completes, so
+between scans its position covariance grows and with it the robust safety radius
+
+    r_th,i(t) = r_th + growth * delta_i(t),   delta_i = largest eigenvalue of P_i[:2, :2]   (m^2)
+
+(the paper's growth of 10 therefore has units 1/m). Over the NMPC horizon an obstacle is extrapolated
+with the filter's velocity, p + k Ts v (eq. 17), or, "without priori", held at its current position.
+
+Units: positions m, velocities m/s, times s. State [x, y, vx, vy] in the world frame.
+Per PAPER.md section 7 a track starts from two scans: its velocity is the finite difference of the
+first two measured positions rather than an arbitrary zero that would be extrapolated with confidence.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+# Sonar measures position only.
+_H = np.hstack([np.eye(2), np.zeros((2, 2))])
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Tuning of the obstacle filters and of the robust radius (SI units)."""
+
+    accel_std: float = 0.02  # white-acceleration process noise (m/s^2) of the constant-velocity model
+    meas_std_m: float = 0.05  # position measurement noise std (m)
+    r_th_m: float = 1.0  # base safety radius r_th (m)
+    growth: float = 10.0  # r_th,i = r_th + growth * delta_i (paper: 10), 1/m since delta is in m^2
+    init_velocity_std: float = 0.2  # velocity std of a track's first estimate (m/s)
+
+
+def _transition(dt: float) -> np.ndarray:
+    """Constant-velocity transition over dt (s) for the state [x, y, vx, vy]."""
+    f = np.eye(4)
+    f[0, 2] = f[1, 3] = dt
+    return f
+
+
+def _process_noise(dt: float, accel_std: float) -> np.ndarray:
+    """Discrete white-noise acceleration Q over dt (s): an acceleration of std accel_std (m/s^2),
+    constant over the step and independent per axis (equal to filterpy's
+    Q_discrete_white_noise(2, dt, accel_std**2, block_size=2, order_by_dim=False)).
+
+    Note that this model's noise intensity depends on the step: predicting in m steps of dt/m adds a
+    velocity variance of accel_std^2 dt^2 / m, not accel_std^2 dt^2. accel_std is thus tuned for the
+    control period the filter is predicted at.
+    """
+    q = accel_std**2 * np.array([[dt**4 / 4.0, dt**3 / 2.0], [dt**3 / 2.0, dt**2]])
+    # kron keeps the [x, y, vx, vy] ordering: each 2x2 block of q couples one position with its velocity.
+    return np.kron(q, np.eye(2))
+
+
+class ObstacleTrack:
+    """One filterpy.kalman.KalmanFilter, state [x, y, vx, vy], constant velocity.
+
+    Attributes:
+        kf: the filterpy KalmanFilter (x has shape (4, 1); P is (4, 4), m^2, m^2/s, m^2/s^2).
+        n_updates: measurements absorbed, the first one (which started the track) included.
+        last_update_t: time stamp (s) of the latest measurement.
+    """
+
+    def __init__(self, cfg: TrackingConfig, z: tuple[float, float], t: float) -> None:
+        """Start a track from its first measured position z (m) taken at time t (s).
+
+        The velocity is unknown: zero with std cfg.init_velocity_std until the second scan.
+        """
+        self.cfg = cfg
+        self._r = cfg.meas_std_m**2 * np.eye(2)
+        self.kf = KalmanFilter(dim_x=4, dim_z=2)
+        self.kf.H = _H.copy()
+        self.kf.R = self._r.copy()
+        z1 = np.asarray(z, dtype=float).reshape(2)
+        self.kf.x = np.concatenate([z1, np.zeros(2)]).reshape(4, 1)
+        self.kf.P = np.diag([cfg.meas_std_m**2] * 2 + [cfg.init_velocity_std**2] * 2)
+        self.kf.Q = np.zeros((4, 4))
+        self._t = float(t)  # time (s) the filter's state refers to
+        self._first_z = z1  # kept for the two-scan velocity start
+        self._first_t = float(t)
+        self._velocity_started = False
+        self.n_updates = 1
+        self.last_update_t = float(t)
+
+    # ------------------------------------------------------------------ filter steps
+
+    def predict(self, t: float) -> None:
+        """Predict the state to time t (s); a no-op if t is not after the filter's time."""
+        dt = float(t) - self._t
+        if dt <= 0.0:
+            return
+        self.kf.predict(F=_transition(dt), Q=_process_noise(dt, self.cfg.accel_std))
+        self._t = float(t)
+
+    def update(self, z: tuple[float, float], t: float) -> None:
+        """Absorb a sonar measurement z (m) of the position taken at time t (s).
+
+        The filter is first predicted to t. The second measurement of a track sets its velocity from
+        the two positions (two-scan start); later ones are ordinary Kalman updates. A measurement
+        stamped before the filter's time (the filter was already predicted past t) is related to the
+        current state through the constant-velocity model, z = p - lag v, instead of being applied
+        as if it were taken now, which would bias the position by v * lag.
+        """
+        self.predict(t)
+        z = np.asarray(z, dtype=float).reshape(2)
+        t = float(t)
+        lag = self._t - t  # >= 0: how far the filter's time is past the measurement's
+        if not self._velocity_started and t > self._first_t:
+            self._start_velocity(z, t, lag)
+        else:
+            # A repeat at or before the first stamp carries no velocity information, so it is a
+            # plain update and the velocity still starts from the next scan.
+            if lag > 0.0:
+                h = _H.copy()
+                h[0, 2] = h[1, 3] = -lag
+                # The process noise between the measurement and now enters as extra measurement
+                # noise (its correlation with the current state is neglected: lags are short).
+                r = self._r + _process_noise(lag, self.cfg.accel_std)[:2, :2]
+                self.kf.update(z.reshape(2, 1), R=r, H=h)
+            else:
+                self.kf.update(z.reshape(2, 1))
+        self.n_updates += 1
+        self.last_update_t = max(self.last_update_t, t)
+
+    def _start_velocity(self, z2: np.ndarray, t2: float, lag: float) -> None:
+        """Two-scan start: state and covariance at t2 from z1 (at t1) and z2, then predicted by lag.
+
+        With z_i = p_i + n_i, n_i ~ N(0, R):  p = z2, v = (z2 - z1) / dt, so
+        Cov(p) = R, Cov(p, v) = R / dt, Cov(v) = 2 R / dt^2 + the velocity change over the gap
+        (under the white-acceleration model the finite difference is the mid-gap velocity, off from
+        v(t2) by a dt / 2). The prior from the first scan is discarded: it holds no velocity information.
+        """
+        dt = t2 - self._first_t
+        r = self.cfg.meas_std_m**2
+        v = (z2 - self._first_z) / dt
+        p_cov = np.array([[r, r / dt], [r / dt, 2.0 * r / dt**2 + (self.cfg.accel_std * dt / 2.0) ** 2]])
+        x = np.concatenate([z2, v]).reshape(4, 1)
+        p = np.kron(p_cov, np.eye(2))
+        if lag > 0.0:
+            f = _transition(lag)
+            x = f @ x
+            p = f @ p @ f.T + _process_noise(lag, self.cfg.accel_std)
+        self.kf.x = x
+        self.kf.P = p
+        # Keep filterpy's bookkeeping consistent with a completed update.
+        self.kf.x_post = x.copy()
+        self.kf.P_post = p.copy()
+        self._velocity_started = True
+
+    # ------------------------------------------------------------------ estimates
+
+    @property
+    def position(self) -> np.ndarray:
+        """Estimated position (m), shape (2,), at the filter's latest time."""
+        return self.kf.x[:2, 0].copy()
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Estimated velocity (m/s), shape (2,)."""
+        return self.kf.x[2:, 0].copy()
+
+    @property
+    def delta(self) -> float:
+        """Uncertainty delta_i (m^2): largest eigenvalue of the position covariance P[:2, :2].
+
+        Called after predict(t) this is the paper's prior (predicted) covariance at t. Right after an
+        update it is the posterior, i.e. the prior at the scan time for a vanishing prediction step,
+        so the radius drops as soon as a scan arrives instead of one control cycle later.
+        """
+        return float(np.linalg.eigvalsh(self.kf.P[:2, :2])[-1])
+
+    @property
+    def r_th(self) -> float:
+        """Robust safety radius r_th,i = r_th + growth * delta_i (m)."""
+        return self.cfg.r_th_m + self.cfg.growth * self.delta
+
+    def predict_horizon(self, n: int, ts: float, use_prior: bool = True) -> np.ndarray:
+        """Obstacle positions (m) over the horizon, shape (n, 2): p + k ts v for k = 1..n (eq. 17).
+
+        ts is the NMPC step (s). With use_prior False every row is the current position (the paper's
+        "without priori" comparison). The filter itself is not advanced.
+        """
+        p = self.position
+        if not use_prior:
+            return np.tile(p, (n, 1))
+        k = np.arange(1, n + 1, dtype=float)
+        return p[None, :] + (k * ts)[:, None] * self.velocity[None, :]
+
+
+class ObstacleTracker:
+    """Tracks keyed by obstacle id (ideal sensors deliver ids; a detector will associate later).
+
+    Tracks are never dropped here: an obstacle no longer measured keeps a growing r_th, and what to
+    do with it is the caller's decision.
+    """
+
+    def __init__(self, cfg: TrackingConfig) -> None:
+        self.cfg = cfg
+        self._tracks: dict[int, ObstacleTrack] = {}
+
+    def predict(self, t: float) -> None:
+        """Predict all tracks to time t (s); call once per control cycle."""
+        for track in self._tracks.values():
+            track.predict(t)
+
+    def update(self, measurements: dict[int, tuple[float, float]], t: float) -> None:
+        """Absorb one scan: measured positions (m) by obstacle id, taken at time t (s).
+
+        Unseen ids start new tracks.
+        """
+        for oid, z in measurements.items():
+            track = self._tracks.get(oid)
+            if track is None:
+                self._tracks[oid] = ObstacleTrack(self.cfg, z, t)
+            else:
+                track.update(z, t)
+
+    @property
+    def tracks(self) -> dict[int, ObstacleTrack]:
+        """The tracks by obstacle id (the live dict: do not mutate)."""
+        return self._tracks
+
+    def horizon(self, n: int, ts: float, use_prior: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Horizon input of the NMPC for the m tracks in ascending id order.
+
+        Returns positions over the horizon (m, n, 2) in m, current positions (m, 2) in m and
+        robust radii r_th (m,) in m.
+        """
+        ids = sorted(self._tracks)
+        pred = np.zeros((len(ids), n, 2))
+        cur = np.zeros((len(ids), 2))
+        r_th = np.zeros(len(ids))
+        for i, oid in enumerate(ids):
+            track = self._tracks[oid]
+            pred[i] = track.predict_horizon(n, ts, use_prior)
+            cur[i] = track.position
+            r_th[i] = track.r_th
+        return pred, cur, r_th
