@@ -35,7 +35,7 @@ from controllers.model import ModelParams
 _TWO_PI = 2.0 * math.pi
 
 
-def wrap_angle(a: float) -> float:
+def _wrap(a: float) -> float:
     """Wrap an angle (rad) to (-pi, pi]."""
     return math.pi - (math.pi - a) % _TWO_PI
 
@@ -103,9 +103,9 @@ class ExtendedStateObserver:
         inside Euler's stability region."""
         if not (math.isfinite(max_step_s) and max_step_s > 0.0):
             raise ValueError(f"max_step_s must be positive, got {max_step_s}")
-        self.params = params
-        self.gains = gains
-        self.max_step_s = float(max_step_s)
+        self._p = params
+        self._g = gains
+        self._h_max = float(max_step_s)
         self._initialised = False
         self.reset(0.0, 0.0, 0.0)
         self._initialised = False
@@ -116,7 +116,7 @@ class ExtendedStateObserver:
         """Start from a pose measurement (m, m, rad): velocities and disturbances 0, pose = measurement."""
         # Last measurement; the body-frame displacements are counted from it, so the
         # accumulated zeta, chi never grow without bound (only the estimate's offset is kept).
-        self._x_m, self._y_m, self._psi_m = float(x), float(y), wrap_angle(float(psi))
+        self._x_m, self._y_m, self._psi_m = float(x), float(y), _wrap(float(psi))
         self._t_since = 0.0  # s since the last measurement (> 0 only while coasting)
         # Observer states. _zeta_rel, _chi_rel are zeta_hat - zeta and chi_hat - chi with zeta, chi
         # taken at the last measurement (m): right after an update they are the estimation errors.
@@ -140,8 +140,8 @@ class ExtendedStateObserver:
             return
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"update needs dt > 0, got {dt}")
-        psi_new = wrap_angle(float(psi))
-        dpsi = wrap_angle(psi_new - self._psi_m)  # shortest turn between the two measurements
+        psi_new = _wrap(float(psi))
+        dpsi = _wrap(psi_new - self._psi_m)  # shortest turn between the two measurements
         # Rotate the world increment into the body frame at the mean heading: the chord of a turn
         # at constant rate points along the mid-interval heading, so this is second-order accurate.
         psi_mid = self._psi_m + 0.5 * dpsi
@@ -176,10 +176,10 @@ class ExtendedStateObserver:
     def _integrate(self, f_u: float, f_r: float, dt: float, meas: tuple[float, float, float] | None) -> None:
         """Explicit Euler sub-steps over dt; ``meas`` = rates (rad/s, m/s, m/s) of the linearly
         interpolated measured heading, zeta and chi since the last measurement, or None to coast."""
-        p, g = self.params, self.gains
+        p, g = self._p, self._g
         l1, l2, l3, l4, l5, l6, l7, l8, l9 = g.l
         lam = g.lam
-        n = max(1, math.ceil(dt / self.max_step_s - 1e-9))
+        n = max(1, math.ceil(dt / self._h_max - 1e-9))
         h = dt / n
         # Input terms are constant over the interval (zero-order hold of the applied input).
         in_r = g.b0 * f_r / p.m33
@@ -193,7 +193,7 @@ class ExtendedStateObserver:
             else:
                 # Errors against the interpolated measurement; the heading error is wrapped so a
                 # measurement jumping from +pi to -pi is a small error, not a 2 pi kick.
-                e_psi = wrap_angle(psi_hat - (self._psi_m + meas[0] * tau))
+                e_psi = _wrap(psi_hat - (self._psi_m + meas[0] * tau))
                 e_zeta = zeta - meas[1] * tau
                 e_chi = chi - meas[2] * tau
                 k_psi = math.tanh(lam * e_psi)
@@ -219,7 +219,7 @@ class ExtendedStateObserver:
             a_v += h * a_v_dot
             a_r += h * a_r_dot
             tau += h
-        self._psi_hat = wrap_angle(psi_hat)
+        self._psi_hat = _wrap(psi_hat)
         self._zeta_rel, self._chi_rel = zeta, chi
         self._u, self._v, self._r = u, v, r
         self._a_u, self._a_v, self._a_r = a_u, a_v, a_r
@@ -242,7 +242,7 @@ class ExtendedStateObserver:
     @property
     def disturbance_force(self) -> np.ndarray:
         """The extended states as the NMPC model's tau_d: [m11 a_u, m22 a_v, m33 a_r] (N, N, N m)."""
-        p = self.params
+        p = self._p
         return np.array([p.m11 * self._a_u, p.m22 * self._a_v, p.m33 * self._a_r])
 
     @property
@@ -254,7 +254,7 @@ class ExtendedStateObserver:
         """
         # Rotate at the mean of the measured and estimated heading, mirroring how the increments
         # were rotated into the body frame (they differ only while coasting).
-        psi_rot = self._psi_m + 0.5 * wrap_angle(self._psi_hat - self._psi_m)
+        psi_rot = self._psi_m + 0.5 * _wrap(self._psi_hat - self._psi_m)
         c, s = math.cos(psi_rot), math.sin(psi_rot)
         x_hat = self._x_m + c * self._zeta_rel - s * self._chi_rel
         y_hat = self._y_m + s * self._zeta_rel + c * self._chi_rel

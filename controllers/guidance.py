@@ -249,3 +249,18 @@ class SplinePath:
         """
         near = math.hypot(x - float(self._end[0]), y - float(self._end[1])) <= tolerance_m
         return bool(near or s >= self.length)
+
+
+def progress_target(s_closest: float, s_target: float, step_m: float, lead_m: float) -> float:
+    """Arc length (m) where the horizon reference starts this cycle.
+
+    With lead_m = 0 this is the paper's closest-point target. With lead_m > 0 the
+    target advances by step_m (desired speed x Ts) each cycle but never more than
+    lead_m ahead of the closest point, nor behind it: a vehicle that stops in front
+    of an obstacle sees its reference move on, so waiting stops being cheaper than
+    a detour (PAPER.md section 7: closest-point guidance never passes a static
+    obstacle on the path).
+    """
+    if lead_m <= 0.0:
+        return s_closest
+    return max(s_closest, min(s_target + step_m, s_closest + lead_m))

@@ -19,7 +19,7 @@ import numpy as np
 
 from controllers.allocation import FinMap
 from controllers.eso import EsoGains, ExtendedStateObserver
-from controllers.guidance import SplinePath
+from controllers.guidance import SplinePath, progress_target
 from controllers.model import ModelParams
 from controllers.nmpc import Nmpc, NmpcConfig
 from controllers.tracking import ObstacleTracker, TrackingConfig
@@ -144,7 +144,7 @@ class ClosedLoop:
         tau = np.zeros(2)  # the commanded [f_u, f_r], held between control cycles
         freqs = (0.0, 0.0)
         last_ctrl_pose = meas.copy()
-        s_est = s_true = 0.0
+        s_est = s_true = s_ref = 0.0
         held: dict[int, np.ndarray] = {}  # last sonar-updated estimate (the "without priori" obstacle)
         rows: list[list[float]] = []
         solve_ms: list[float] = []
@@ -186,7 +186,8 @@ class ClosedLoop:
                 last_ctrl_pose = meas.copy()
                 x0 = np.array([x_m, y_m, psi_m, *vel])
                 s_est, _ = self.path.closest(x_m, y_m, s_hint=s_est)
-                ref3 = self.path.reference(s_est, c.np + 1, u_ref * ts, psi_near=psi_m)
+                s_ref = progress_target(s_est, s_ref, u_ref * ts, c.reference_lead_m)
+                ref3 = self.path.reference(s_ref, c.np + 1, u_ref * ts, psi_near=psi_m)
                 xref = np.zeros((c.np, 6))
                 xref[:, :3] = ref3[:-1]
                 xref[:, 3] = u_ref

@@ -216,6 +216,12 @@ class ControllerConfig:
     k: float = _f(10.0, "logistic sharpness of the collision cost (1/m)", gt=0.0)
     r_th_m: float = _f(1.0, "base safety radius r_th (m)", gt=0.0)
     r_th_growth: float = _f(10.0, "r_th,i = r_th + growth * delta_i (paper: 10)", ge=0.0)
+    reference_lead_m: float = _f(
+        2.0,
+        "how far the horizon reference may run ahead of the closest path point (m); 0 = the paper's "
+        "closest-point target, which never passes a static obstacle",
+        ge=0.0,
+    )
     eso_gains: str = _f(
         "bandwidth", "ESO gains: printed (the paper's l1..l9) or bandwidth", choices=("printed", "bandwidth")
     )

@@ -1,0 +1,94 @@
+"""The NMPC alone, on the paper's model (controllers.model as the plant): no twin, no MuJoCo."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from controllers.allocation import FinMap
+from controllers.guidance import SplinePath, progress_target
+from controllers.model import ModelParams, discrete_step
+from controllers.nmpc import Nmpc, NmpcConfig
+
+FINS = FinMap(gain_n_per_hz=0.56975, lever_arm_m=0.12107, max_hz=20.0)
+PARAMS = ModelParams()
+
+
+def closed_loop_on_model(
+    obstacle: tuple[float, float] | None, seconds: float = 45.0, lead_m: float = 2.0
+) -> dict:
+    cfg = NmpcConfig(max_obstacles=1)
+    mpc = Nmpc(cfg, PARAMS, FINS)
+    mpc.reset()
+    path = SplinePath([(0.0, 0.0), (10.0, 0.0)], extension_m=5.0)
+    x = np.zeros(6)
+    tau = np.zeros(2)
+    s = s_ref = 0.0
+    ys, xs, dists, ok, times = [], [], [], [], []
+    for _ in range(round(seconds / cfg.ts_s)):
+        s, _ = path.closest(x[0], x[1], s_hint=s)
+        s_ref = progress_target(s, s_ref, 0.2 * cfg.ts_s, lead_m)
+        ref = path.reference(s_ref, cfg.horizon + 1, 0.2 * cfg.ts_s, psi_near=x[2])
+        xref = np.zeros((cfg.horizon, 6))
+        xref[:, :3] = ref[:-1]
+        xref[:, 3] = 0.2
+        if obstacle is None:
+            now, pred, r_th = np.zeros((0, 2)), np.zeros((0, cfg.horizon, 2)), np.zeros(0)
+        else:
+            now = np.array([obstacle])
+            pred = np.repeat(now[:, None, :], cfg.horizon, axis=1)
+            r_th = np.array([1.0])
+        res = mpc.solve(x, np.zeros(3), tau, xref, now, pred, r_th, use_prior=True)
+        ok.append(res.success)
+        times.append(res.solve_time_s)
+        # What the fins can really do: through the allocation and back.
+        tau = np.array(FINS.to_wrench(*FINS.to_frequencies(*res.u)))
+        x = discrete_step(x, tau, (0.0, 0.0, 0.0), PARAMS, cfg.ts_s, substeps=4)
+        xs.append(x[0])
+        ys.append(x[1])
+        if obstacle is not None:
+            dists.append(np.hypot(x[0] - obstacle[0], x[1] - obstacle[1]))
+    return {"x": np.array(xs), "y": np.array(ys), "d": np.array(dists), "ok": ok, "times": times}
+
+
+def test_passes_a_static_obstacle_beside_the_path_and_returns() -> None:
+    obstacle = (4.0, -0.5)  # centre 0.5 m beside the path: inside 0.3 + 0.5 m
+    run = closed_loop_on_model(obstacle)
+    assert all(run["ok"])
+    assert run["d"].min() >= 0.3 + 0.5, f"safety violation: {run['d'].min():.3f} m"
+    assert run["x"][-1] > 7.0, "the vehicle must pass the obstacle"
+    passed = run["x"] > 6.5
+    assert np.abs(run["y"][passed][-10:]).max() < 0.1, "back on the path after the evasion"
+    # It swerved to the side away from the obstacle.
+    assert run["y"].max() > 0.2
+
+
+def test_closest_point_guidance_waits_in_front_of_the_obstacle() -> None:
+    """The paper's closest-point target (lead 0) never passes: waiting is cheaper than a detour
+    (PAPER.md section 7). This is why the loop lets the reference progress."""
+    run = closed_loop_on_model((4.0, -0.5), seconds=30.0, lead_m=0.0)
+    assert run["x"][-1] < 3.5
+
+
+def test_follows_a_straight_path_without_obstacles() -> None:
+    run = closed_loop_on_model(None, seconds=30.0)
+    assert all(run["ok"])
+    assert np.abs(run["y"]).max() < 0.05
+    assert abs(run["x"][-1] - 0.2 * 30.0) < 1.0
+
+
+def test_fin_limits_bound_the_inputs() -> None:
+    cfg = NmpcConfig(max_obstacles=1)
+    mpc = Nmpc(cfg, PARAMS, FINS)
+    mpc.reset()
+    xref = np.zeros((cfg.horizon, 6))
+    xref[:, 0] = 100.0  # far ahead: wants full thrust
+    xref[:, 1] = 50.0
+    res = mpc.solve(
+        np.zeros(6), np.zeros(3), np.zeros(2), xref, np.zeros((0, 2)), np.zeros((0, 25, 2)), np.zeros(0), True
+    )
+    f_u, f_r = res.u
+    t_max = FINS.max_thrust_n
+    for thrust in (f_u / 2 - f_r / (2 * FINS.lever_arm_m), f_u / 2 + f_r / (2 * FINS.lever_arm_m)):
+        assert abs(thrust) <= t_max * (1 + 1e-6)
+    left, right = FINS.to_frequencies(f_u, f_r)
+    assert max(abs(left), abs(right)) > 19.0  # it uses what it has
