@@ -20,6 +20,13 @@ accelerations (m/s^2, m/s^2, rad/s^2): the paper calls them tau_d but adds them 
 velocity derivative directly. ``disturbance_force`` converts them to the forces the
 NMPC model takes (force = mass x acceleration).
 
+What to expect: the model terms use the observer's own velocity estimates, so a channel's error
+dynamics carry its damping k = d/m and, linearised, a_hat / a = l3 / (s^3 + (l1 + k) s^2 + (l2 + k l1) s
++ l3) (gains times lam). With the printed yaw gains (k = 2.7 1/s) that is a lag of 0.645 rad at the
+paper's 0.09 rad/s disturbance, which also leaves r_hat about 0.03 rad/s off; through the sway term
+-m11/m22 u_hat r_hat that error is as large as the paper's sway disturbance at 0.2 m/s cruise. Doubling
+the bandwidths (EsoGains.bandwidth(2.4, 1.6, 1.6)) cuts both by about three.
+
 Only NumPy is used: this runs unchanged on the vehicle.
 """
 
@@ -80,8 +87,9 @@ class EsoGains:
     ) -> EsoGains:
         """Bandwidth gains (3w, 3w^2, w^3) per channel, w in rad/s.
 
-        With lam = 1 this puts all three observer poles of a channel at -w (linearised);
-        the defaults reproduce the paper's printed yaw, surge and sway gains except its l6, l9.
+        With lam = 1 this puts the three poles of a channel's correction loop at -w (linearised, and
+        leaving out the model's damping term, which adds lag: see the module docstring). The defaults
+        reproduce the paper's printed yaw, surge and sway gains except its l6, l9.
         """
         gains: list[float] = []
         for w in (w_yaw, w_surge, w_sway):
@@ -99,8 +107,8 @@ class ExtendedStateObserver:
 
     def __init__(self, params: ModelParams, gains: EsoGains, max_step_s: float = 0.005) -> None:
         """``params``: the model (masses kg, kg m^2; damping N s/m, N m s/rad). ``max_step_s``: the
-        longest explicit Euler sub-step (s); the observer poles sit near 1-2.4 rad/s, so 5 ms is far
-        inside Euler's stability region."""
+        longest explicit Euler sub-step (s); the observer poles are a few rad/s at most (under 6 rad/s
+        with doubled yaw bandwidth), so 5 ms is far inside Euler's stability region."""
         if not (math.isfinite(max_step_s) and max_step_s > 0.0):
             raise ValueError(f"max_step_s must be positive, got {max_step_s}")
         self._p = params

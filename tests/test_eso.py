@@ -1,32 +1,36 @@
 """The extended state observers (PAPER.md section 4) against an independent integration of the paper's model.
 
-The truth is the paper's 3-DOF model written out again here (not controllers.model) and integrated with
-scipy's solve_ivp under the paper's disturbance; its pose is sampled at 50 Hz and fed to the observer
-with the input applied over each interval. Estimates are judged over t in [60, 120] s, after the
-observers' transients (their slowest pole is about 8 s with the printed yaw gains).
+The truth is the paper's 3-DOF model written out again here (not taken from controllers.model) and
+integrated with scipy's solve_ivp under the paper's disturbance; its pose is sampled at 50 Hz and fed
+to the observer with the input applied over each interval. Estimates are judged over t in [60, 120] s,
+after the observers' transients (their slowest pole is about 8 s with the printed yaw gains).
 """
 
 from __future__ import annotations
 
 import math
 from functools import cache
+from typing import Any
 
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
 from controllers.eso import EsoGains, ExtendedStateObserver
-from controllers.model import ModelParams
+from controllers.model import ModelParams, state_derivative
 
 P = ModelParams()
-MASS = np.array([P.m11, P.m22, P.m33])  # kg, kg, kg m^2, order [surge, sway, yaw]
+MASS = np.array([P.m11, P.m22, P.m33])  # kg, kg, kg m^2; order [surge, sway, yaw] as disturbance_accel
+DAMP = np.array([P.d11, P.d22, P.d33]) / MASS  # 1/s, the observers' own-velocity damping terms
 DT = 0.02  # s, 50 Hz pose measurements
-T_END = 120.0  # s
-T_EVAL = 60.0  # s, start of the evaluation window
+T_EVAL, T_END = 60.0, 120.0  # s, the evaluation window
+T_LONG = 200.0  # s, the truth is integrated this far for the whole-period diagnosis
 W_DIST = np.array([0.075, 0.075, 0.09])  # rad/s, the paper's disturbance frequencies
 AMP_FORCE = np.array([0.5, 0.4, 0.3])  # N, N, N m, the paper's disturbance amplitudes
 AMP_ACCEL = AMP_FORCE / MASS  # m/s^2, m/s^2, rad/s^2: what the extended states estimate
 CHANNELS = ("surge", "sway", "yaw")
+PRINTED = EsoGains.printed()
+DOUBLED = EsoGains.bandwidth(2.4, 1.6, 1.6)  # twice the paper's bandwidths
 
 
 def tau_d(t: float, yaw: bool = True) -> np.ndarray:
@@ -35,17 +39,17 @@ def tau_d(t: float, yaw: bool = True) -> np.ndarray:
 
 
 def f_u(t: float) -> float:
-    """Surge force (N): about 0.19 m/s cruise with a +-30 % variation so surge is excited."""
+    """Surge force (N): about 0.19 m/s cruise with a +-30 % swing so the surge dynamics are excited."""
     return 10.0 + 3.0 * math.sin(0.3 * t)
 
 
 def f_r(t: float) -> float:
-    """Yaw moment (N m): a bias so the vehicle keeps turning (heading crosses +-pi) plus a swing."""
+    """Yaw moment (N m): a bias so the vehicle keeps turning (its heading crosses +-pi) plus a swing."""
     return 0.15 + 0.3 * math.sin(0.2 * t)
 
 
-def _paper_rhs(t: float, s: np.ndarray, yaw_dist: bool) -> list[float]:
-    # The paper's model written out independently of controllers.model (PAPER.md section 2).
+def paper_rhs(t: float, s: np.ndarray, yaw_dist: bool = True) -> list[float]:
+    """PAPER.md section 2 written out independently of controllers.model: d/dt [x, y, psi, u, v, r]."""
     _, _, psi, u, v, r = s
     du, dv, dr = tau_d(t, yaw_dist)
     return [
@@ -59,18 +63,17 @@ def _paper_rhs(t: float, s: np.ndarray, yaw_dist: bool) -> list[float]:
 
 
 @cache
-def truth(yaw_dist: bool = True):
-    """Dense solution of the model from rest at the origin; inputs are smooth so RK45 stays accurate."""
+def truth(yaw_dist: bool = True) -> Any:
+    """Dense solution from rest at the origin (the inputs are smooth, so RK45 stays accurate throughout)."""
     sol = solve_ivp(
-        _paper_rhs, (0.0, T_END), np.zeros(6), args=(yaw_dist,), rtol=1e-10, atol=1e-12, dense_output=True
+        paper_rhs, (0.0, T_LONG), np.zeros(6), args=(yaw_dist,), rtol=1e-10, atol=1e-12, dense_output=True
     )
     assert sol.success
     return sol.sol
 
 
-@cache
-def grid() -> np.ndarray:
-    return np.arange(round(T_END / DT) + 1) * DT
+def sample_times(t_end: float = T_END) -> np.ndarray:
+    return np.arange(round(t_end / DT) + 1) * DT
 
 
 def run_eso(
@@ -82,12 +85,12 @@ def run_eso(
     heading_offset: float = 0.0,
     max_step_s: float = 0.005,
 ) -> dict[str, np.ndarray]:
-    """Feed the observer the sampled true pose; returns truth and estimates at the sample times.
+    """Feed the observer the sampled true pose; return truth and estimates at the sample times.
 
-    noise_seed: add 2 mm / 0.2 deg Gaussian pose noise. coast: (t0, t1) interval with no measurements.
-    heading_offset: rotate the whole world by this angle (rad) - the body-frame estimates must not change.
+    noise_seed: add 2 mm / 0.2 deg Gaussian pose noise. coast: (t0, t1), no measurements in between.
+    heading_offset: rotate the whole world by this angle (rad); body-frame estimates must not change.
     """
-    t = grid() if times is None else times
+    t = sample_times() if times is None else times
     s = truth(yaw_dist)(t).T  # (n, 6)
     c, sn = math.cos(heading_offset), math.sin(heading_offset)
     meas = np.column_stack([c * s[:, 0] - sn * s[:, 1], sn * s[:, 0] + c * s[:, 1], s[:, 2] + heading_offset])
@@ -95,29 +98,31 @@ def run_eso(
         rng = np.random.default_rng(noise_seed)
         meas[:, :2] += rng.normal(0.0, 0.002, (len(t), 2))
         meas[:, 2] += rng.normal(0.0, math.radians(0.2), len(t))
-    meas[:, 2] = np.angle(np.exp(1j * meas[:, 2]))  # a real heading sensor reports a wrapped angle
+    meas[:, 2] = np.angle(np.exp(1j * meas[:, 2]))  # a heading sensor reports a wrapped angle
     eso = ExtendedStateObserver(P, gains, max_step_s=max_step_s)
     eso.reset(*meas[0])
-    n = len(t)
-    vel, acc, force, pose = (np.zeros((n, 3)) for _ in range(4))
-    acc[0], vel[0], force[0], pose[0] = eso.disturbance_accel, eso.velocity, eso.disturbance_force, eso.pose
-    for k in range(1, n):
+    out = {key: np.zeros((len(t), 3)) for key in ("vel", "acc", "force", "pose")}
+
+    def record(k: int) -> None:
+        out["vel"][k], out["acc"][k] = eso.velocity, eso.disturbance_accel
+        out["force"][k], out["pose"][k] = eso.disturbance_force, eso.pose
+
+    record(0)
+    for k in range(1, len(t)):
         h = t[k] - t[k - 1]
         t_mid = t[k - 1] + h / 2  # the midpoint value is the interval's mean input to O(h^2)
         if coast is not None and coast[0] <= t[k - 1] + 1e-9 < coast[1]:
             eso.coast(f_u(t_mid), f_r(t_mid), h)
         else:
             eso.update(*meas[k], f_u(t_mid), f_r(t_mid), h)
-        vel[k], acc[k], force[k], pose[k] = eso.velocity, eso.disturbance_accel, eso.disturbance_force, eso.pose
-    d_true = np.array([tau_d(tk, yaw_dist) for tk in t]) / MASS
-    return {"t": t, "s": s, "meas": meas, "vel": vel, "acc": acc, "force": force, "pose": pose, "d": d_true}
+        record(k)
+    out["d"] = np.array([tau_d(tk, yaw_dist) for tk in t]) / MASS
+    return {"t": t, "s": s, "meas": meas, **out}
 
 
 @cache
-def cached_run(name: str) -> dict[str, np.ndarray]:
-    gains = {"printed": EsoGains.printed(), "doubled": EsoGains.bandwidth(2.4, 1.6, 1.6)}
-    g, _, noisy = name.partition("+")
-    return run_eso(gains[g], noise_seed=2023 if noisy else None)
+def cached_run(gains: EsoGains, noise_seed: int | None = None) -> dict[str, np.ndarray]:
+    return run_eso(gains, noise_seed=noise_seed)
 
 
 def window(r: dict[str, np.ndarray], t0: float = T_EVAL, t1: float = T_END) -> np.ndarray:
@@ -131,36 +136,36 @@ def correlation(r: dict[str, np.ndarray], w: np.ndarray | None = None) -> np.nda
 
 
 def rms_ratio(r: dict[str, np.ndarray], w: np.ndarray | None = None) -> np.ndarray:
-    """RMS estimation error of each disturbance over the window, as a fraction of its amplitude."""
+    """RMS error of each disturbance estimate over the window, as a fraction of its amplitude."""
     w = window(r) if w is None else w
     return np.sqrt(np.mean((r["acc"][w] - r["d"][w]) ** 2, axis=0)) / AMP_ACCEL
 
 
 def velocity_rms(r: dict[str, np.ndarray]) -> np.ndarray:
+    """RMS error of [u_hat, v_hat, r_hat] over the window (m/s, m/s, rad/s)."""
     w = window(r)
     return np.sqrt(np.mean((r["vel"][w] - r["s"][w, 3:]) ** 2, axis=0))
 
 
 def linear_response(gains: EsoGains, channel: int) -> complex:
-    """Linearised transfer a_hat / a at the disturbance frequency.
+    """The linearised observer's a_hat / a at the channel's disturbance frequency.
 
-    The observer's damping term uses its own velocity estimate, so the error dynamics gain the
-    damping k = d/m: a_hat / a = l3 / (s^3 + (l1 + k) s^2 + (l2 + k l1) s + l3).
+    The model terms use the observer's own velocity estimate, so its error dynamics carry the damping
+    k = d/m: a_hat / a = l3 / (s^3 + (l1 + k) s^2 + (l2 + k l1) s + l3), gains scaled by lam.
     """
-    l1, l2, l3 = (lam * g for lam, g in zip([gains.lam] * 3, gains.l[{0: 3, 1: 6, 2: 0}[channel] :][:3]))
-    k = [P.d11 / P.m11, P.d22 / P.m22, P.d33 / P.m33][channel]
-    s = 1j * W_DIST[channel]
+    first = {0: 3, 1: 6, 2: 0}[channel]  # l4-l6 surge, l7-l9 sway, l1-l3 yaw
+    l1, l2, l3 = (gains.lam * g for g in gains.l[first : first + 3])
+    k, s = DAMP[channel], 1j * W_DIST[channel]
     return l3 / (s**3 + (l1 + k) * s**2 + (l2 + k * l1) * s + l3)
 
 
-# ---------------------------------------------------------------------------------------------- gains
+# ----------------------------------------------------------------------------------------------- gains
 
 
 def test_printed_gains_are_the_papers() -> None:
-    g = EsoGains.printed()
-    assert g.l == pytest.approx((3.6, 4.32, 1.728, 2.4, 1.92, 1.516, 2.4, 1.92, 0.528))
-    assert (g.lam, g.b0, g.b1) == (1.0, 1.0, 1.0)
-    assert EsoGains.printed(lam=2.0, b0=0.9, b1=1.1) == EsoGains(g.l, 2.0, 0.9, 1.1)
+    assert PRINTED.l == pytest.approx((3.6, 4.32, 1.728, 2.4, 1.92, 1.516, 2.4, 1.92, 0.528))
+    assert (PRINTED.lam, PRINTED.b0, PRINTED.b1) == (1.0, 1.0, 1.0)
+    assert EsoGains.printed(lam=2.0, b0=0.9, b1=1.1) == EsoGains(PRINTED.l, 2.0, 0.9, 1.1)
 
 
 def test_bandwidth_form() -> None:
@@ -168,12 +173,11 @@ def test_bandwidth_form() -> None:
     assert g.l[5] == pytest.approx(0.512)  # l6 = w_surge^3, w = 0.8 (printed: 1.516)
     assert g.l[8] == pytest.approx(0.512)  # l9 = w_sway^3 (printed: 0.528)
     assert g.l[2] == pytest.approx(1.728)  # l3 = w_yaw^3, w = 1.2
-    # Apart from l6 and l9 the bandwidth form reproduces the printed gains.
-    keep = [0, 1, 2, 3, 4, 6, 7]
-    assert [g.l[i] for i in keep] == pytest.approx([EsoGains.printed().l[i] for i in keep])
-    d = EsoGains.bandwidth(2.4, 1.6, 1.6, lam=1.5)
-    assert d.l == pytest.approx((7.2, 17.28, 13.824, 4.8, 7.68, 4.096, 4.8, 7.68, 4.096))
-    assert d.lam == 1.5
+    keep = [0, 1, 2, 3, 4, 6, 7]  # apart from l6 and l9 it reproduces the printed gains
+    assert [g.l[i] for i in keep] == pytest.approx([PRINTED.l[i] for i in keep])
+    assert DOUBLED.l == pytest.approx((7.2, 17.28, 13.824, 4.8, 7.68, 4.096, 4.8, 7.68, 4.096))
+    g2 = EsoGains.bandwidth(lam=1.5, b0=0.8, b1=1.2)
+    assert (g2.lam, g2.b0, g2.b1) == (1.5, 0.8, 1.2)
 
 
 def test_gains_are_validated() -> None:
@@ -185,82 +189,242 @@ def test_gains_are_validated() -> None:
         EsoGains((1.0,) * 9, lam=0.0)
 
 
-# ---------------------------------------------------------------------------------------------- truth
+# ------------------------------------------------------------------------------------------- the truth
+
+
+def test_truth_ode_is_the_model() -> None:
+    """The independent ODE here and controllers.model are the same model (guards both against typos)."""
+    for t, s in [(3.0, [0.1, -0.2, 2.0, 0.2, -0.03, 0.1]), (77.0, [1.0, 2.0, -1.0, 0.15, 0.02, -0.2])]:
+        ref = state_derivative(np.array(s), (f_u(t), f_r(t)), tau_d(t), P)
+        assert np.allclose(paper_rhs(t, np.array(s)), ref, rtol=1e-12, atol=1e-12)
 
 
 def test_the_truth_moves_and_turns() -> None:
-    """The test trajectory exercises every term: it cruises, turns, and its heading wraps."""
-    r = cached_run("printed")
+    """The test trajectory exercises every observer term: it cruises, turns, and its heading wraps."""
+    r = cached_run(PRINTED)
     s, w = r["s"], window(r)
     assert 0.12 < s[w, 3].mean() < 0.25  # m/s, cruise near the paper's 0.2 m/s
     assert np.ptp(s[w, 5]) > 0.2  # rad/s, the yaw rate swings
-    assert np.abs(s[w, 4]).max() > 0.01  # m/s, u r coupling makes sway
-    assert np.abs(np.diff(r["meas"][w, 2])).max() > 6.0  # the measured heading jumps across +-pi
+    assert np.abs(s[w, 4]).max() > 0.01  # m/s, the u r coupling makes sway
+    assert np.abs(np.diff(r["meas"][:, 2])).max() > 6.0  # the measured heading jumps across +-pi
 
 
-def test_truth_agrees_with_controllers_model() -> None:
-    """The independent ODE here is the same model as controllers.model (guards both against typos)."""
-    from controllers.model import state_derivative
+# ----------------------------------------------------------------------------------------- disturbance
 
-    for t, s in [(3.0, [0.1, -0.2, 2.0, 0.2, -0.03, 0.1]), (77.0, [1.0, 2.0, -1.0, 0.15, 0.02, -0.2])]:
-        s = np.array(s)
-        ref = state_derivative(s, (f_u(t), f_r(t)), tau_d(t), P)
-        assert np.allclose(_paper_rhs(t, s, True), ref, rtol=1e-12, atol=1e-12)
-
-
-# ---------------------------------------------------------------------------------------------- disturbance
-
-
-# With the printed gains the yaw and sway estimates fall short of 0.75 over [60, 120] s: see
-# test_yaw_lag_matches_linear_theory and test_sway_shortfall_is_the_u_r_coupling for why.
-SHORT_WINDOW = "printed gains, [60, 120] s: {} {:.3f} < 0.75 (see the diagnosis tests)"
+# Measured over [60, 120] s with the printed gains: the yaw and sway estimates fall short of 0.75.
+# test_yaw_lag_is_the_linear_observers and test_sway_shortfall_is_the_u_r_coupling show why.
+_SHORT = "printed gains over [60, 120] s: {} correlates at {}, see the diagnosis tests"
 
 
 @pytest.mark.parametrize(
     "channel",
     [
         0,
-        pytest.param(1, marks=pytest.mark.xfail(strict=True, reason=SHORT_WINDOW.format("sway", 0.696))),
-        pytest.param(2, marks=pytest.mark.xfail(strict=True, reason=SHORT_WINDOW.format("yaw", 0.734))),
+        pytest.param(1, marks=pytest.mark.xfail(strict=True, reason=_SHORT.format("sway", 0.696))),
+        pytest.param(2, marks=pytest.mark.xfail(strict=True, reason=_SHORT.format("yaw", 0.734))),
     ],
     ids=CHANNELS,
 )
 def test_printed_gains_disturbance_correlation(channel: int) -> None:
-    assert correlation(cached_run("printed"))[channel] >= 0.75
+    assert correlation(cached_run(PRINTED))[channel] >= 0.75
 
 
 def test_printed_gains_measured_performance() -> None:
-    """Pin what the printed gains do achieve over [60, 120] s (measured, with a margin)."""
-    r = cached_run("printed")
-    corr, rms = correlation(r), rms_ratio(r)
-    assert corr[0] >= 0.95 and rms[0] <= 0.25  # surge: the printed l6 = 1.516 is stiffer than 0.512
-    assert corr[1] >= 0.65 and rms[1] <= 1.0  # sway: dominated by the u r coupling error
-    assert corr[2] >= 0.70 and rms[2] <= 0.5  # yaw: the phase lag of the observer
+    """Pin what the printed gains do achieve over [60, 120] s (measured values, with a margin)."""
+    corr, rms = correlation(cached_run(PRINTED)), rms_ratio(cached_run(PRINTED))
+    assert corr[0] >= 0.95 and rms[0] <= 0.25  # surge: the printed l6 = 1.516 is stiffer than w^3
+    assert corr[1] >= 0.65 and rms[1] <= 1.0  # sway: dominated by the u_hat r_hat coupling error
+    assert corr[2] >= 0.70 and rms[2] <= 0.5  # yaw: the observer's phase lag
 
 
-def test_yaw_lag_matches_linear_theory() -> None:
-    """The yaw estimate is the linearised observer's lagged copy of the truth, nothing worse.
+def test_yaw_lag_is_the_linear_observers() -> None:
+    """The printed-gain yaw estimate is the linearised observer's lagged copy of the truth, no worse.
 
-    Its lag (0.645 rad at 0.09 rad/s with the printed gains) makes the correlation cos(lag) = 0.80 over
-    whole periods, as PAPER.md expects; over the 60 s window [60, 120] s (0.86 of a period) the same
-    estimate correlates at only 0.73, so the shortfall is the window, not the observer.
+    Gain 0.82 and lag 0.645 rad at 0.09 rad/s give correlation cos(lag) = 0.80 over whole periods, as
+    PAPER.md expects; the 60 s window [60, 120] s is 0.86 of a period, over which the same estimate
+    correlates at 0.73. The shortfall is the window, not the observer.
     """
-    g = EsoGains.printed()
-    r = cached_run("printed")
-    h = linear_response(g, 2)
-    w = window(r)
+    h = linear_response(PRINTED, 2)
+    r = run_eso(PRINTED, times=sample_times(T_LONG))
+    w = window(r, T_EVAL, T_LONG)
     t = r["t"][w]
     basis = np.column_stack([np.sin(W_DIST[2] * t), np.cos(W_DIST[2] * t), np.ones_like(t)])
     a, b, _ = np.linalg.lstsq(basis, r["acc"][w, 2], rcond=None)[0]
-    assert math.hypot(a, b) / AMP_ACCEL[2] == pytest.approx(abs(h), abs=0.02)
-    assert -math.atan2(b, a) == pytest.approx(-np.angle(h), abs=0.02)
-    # Over two whole yaw periods the correlation is the theory's cos(lag).
-    periods = window(r, T_EVAL, T_EVAL + 2 * 2 * math.pi / W_DIST[2])
-    extended = run_eso(g, times=np.arange(round((T_EVAL + 140.0) / DT) + 1) * DT) if False else None
-    assert extended is None
-    assert periods.sum() < len(r["t"])  # the window is cut by T_END: use a longer run below
-    long_t = np.arange(round(200.0 / DT) + 1) * DT
-    long_r = _long_run(g, long_t)
-    two_periods = window(long_r, T_EVAL, T_EVAL + 2 * 2 * math.pi / W_DIST[2])
-    assert correlation(long_r, two_periods)[2] == pytest.approx(math.cos(np.angle(h)), abs=0.02)
-    assert correlation(long_r, two_periods)[2] >= 0.75
+    assert math.hypot(a, b) / AMP_ACCEL[2] == pytest.approx(abs(h), abs=0.02)  # measured 0.820, theory 0.823
+    assert math.atan2(b, a) == pytest.approx(np.angle(h), abs=0.02)  # measured -0.636 rad, theory -0.645
+    two_periods = window(r, T_EVAL, T_EVAL + 2 * 2 * math.pi / W_DIST[2])
+    assert correlation(r, two_periods)[2] == pytest.approx(math.cos(np.angle(h)), abs=0.02)  # 0.805 vs 0.799
+    assert correlation(r, two_periods)[2] >= 0.75
+
+
+def test_sway_shortfall_is_the_u_r_coupling() -> None:
+    """Without the yaw disturbance the sway estimate is as good as its linear observer predicts.
+
+    The sway model term -m11/m22 u_hat r_hat uses the estimated yaw rate; the yaw observer's lag under
+    tau_dr leaves r_hat about 0.03 rad/s RMS off, which at u = 0.19 m/s is an acceleration error as large
+    as the sway disturbance itself (0.0065 m/s^2). Removing tau_dr (r_hat then converges) restores it.
+    """
+    r = run_eso(PRINTED, yaw_dist=False)
+    h = linear_response(PRINTED, 1)
+    w = window(r)
+    assert velocity_rms(r)[2] < 0.001  # rad/s: r_hat is accurate without the yaw disturbance
+    assert np.corrcoef(r["acc"][w, 1], r["d"][w, 1])[0, 1] >= 0.85
+    assert rms_ratio(r)[1] <= abs(1 - h) / math.sqrt(2) + 0.05
+
+
+@pytest.mark.parametrize("channel", [0, 1, 2], ids=CHANNELS)
+def test_doubled_bandwidth_rms_error(channel: int) -> None:
+    r = cached_run(DOUBLED)
+    assert rms_ratio(r)[channel] <= 0.35
+    assert correlation(r)[channel] >= 0.93
+
+
+def test_disturbance_force_is_mass_times_acceleration() -> None:
+    r = cached_run(DOUBLED)
+    assert np.allclose(r["force"], r["acc"] * MASS, rtol=1e-12, atol=0.0)
+    w = window(r)  # in force units the doubled-bandwidth estimate is within 35 % of the paper's amplitudes
+    assert np.all(np.sqrt(np.mean((r["force"][w] - r["d"][w] * MASS) ** 2, axis=0)) <= 0.35 * AMP_FORCE)
+
+
+# -------------------------------------------------------------------------------------- velocity, pose
+
+
+def test_velocity_estimates_converge() -> None:
+    """RMS errors of u_hat, v_hat, r_hat over [60, 120] s (measured values with about 1.5x margin).
+
+    r_hat carries the yaw observer's lag: 0.03 rad/s with the printed gains, 0.009 with doubled ones.
+    """
+    assert np.all(velocity_rms(cached_run(PRINTED)) <= [0.0015, 0.0045, 0.045])
+    assert np.all(velocity_rms(cached_run(DOUBLED)) <= [0.001, 0.001, 0.014])
+
+
+def _pose_rms(r: dict[str, np.ndarray]) -> tuple[float, float, float]:
+    """RMS over the window: filtered position error (m), heading error (rad), measured position error (m)."""
+    w = window(r)
+    pos = np.sqrt(np.mean(np.sum((r["pose"][w, :2] - r["s"][w, :2]) ** 2, axis=1)))
+    psi = np.sqrt(np.mean(np.angle(np.exp(1j * (r["pose"][w, 2] - r["s"][w, 2]))) ** 2))
+    meas = np.sqrt(np.mean(np.sum((r["meas"][w, :2] - r["s"][w, :2]) ** 2, axis=1)))
+    return float(pos), float(psi), float(meas)
+
+
+@pytest.mark.parametrize(
+    ("gains", "psi_bound_deg"), [(PRINTED, 0.6), (DOUBLED, 0.15)], ids=["printed", "doubled"]
+)
+def test_pose_filters_the_measurement(gains: EsoGains, psi_bound_deg: float) -> None:
+    """The filtered position beats 2 mm noisy measurements; the filtered heading carries the yaw lag.
+
+    Measured: position 1.26 / 0.70 mm RMS (printed / doubled) against 2.83 mm measured. The heading
+    estimate lags by about 0.47 deg RMS with the printed gains - worse than the 0.2 deg measurement
+    noise, the psi_hat error that goes with the yaw disturbance lag - and 0.09 deg with doubled gains.
+    """
+    r = cached_run(gains, 7)
+    pos, psi, meas = _pose_rms(r)
+    assert pos < 0.5 * meas
+    assert psi < math.radians(psi_bound_deg)
+    assert np.all((r["pose"][:, 2] > -math.pi) & (r["pose"][:, 2] <= math.pi))
+
+
+@pytest.mark.parametrize(
+    "channel",
+    [
+        0,
+        pytest.param(1, marks=pytest.mark.xfail(strict=True, reason="sway: 0.696 even without noise")),
+        2,
+    ],
+    ids=CHANNELS,
+)
+def test_pose_noise_printed_gains(channel: int) -> None:
+    noisy, clean = cached_run(PRINTED, 7), cached_run(PRINTED)
+    assert abs(correlation(noisy)[channel] - correlation(clean)[channel]) <= 0.02
+    assert rms_ratio(noisy)[channel] <= rms_ratio(clean)[channel] + 0.03
+    assert correlation(noisy)[channel] >= 0.7
+
+
+def test_pose_noise_doubled_bandwidth() -> None:
+    r = cached_run(DOUBLED, 7)
+    assert np.all(rms_ratio(r) <= 0.35)
+    assert np.all(correlation(r) >= 0.93)
+    assert np.all(velocity_rms(r) <= [0.0015, 0.0015, 0.014])
+
+
+# ----------------------------------------------------------------------------------------- lost frames
+
+
+@pytest.mark.parametrize(
+    ("gains", "psi_bound_deg"), [(PRINTED, 2.5), (DOUBLED, 1.0)], ids=["printed", "doubled"]
+)
+def test_coast_then_resume(gains: EsoGains, psi_bound_deg: float) -> None:
+    """0.5 s without measurements: the prediction holds, and the estimates rejoin the uninterrupted run."""
+    t0, t1 = 70.0, 70.5
+    ref, r = cached_run(gains), run_eso(gains, coast=(t0, t1))
+    k0, k1 = round(t0 / DT), round(t1 / DT)
+    # Coasting integrates the model only: the disturbance estimates are held.
+    assert np.array_equal(r["acc"][k0 : k1 + 1], np.repeat(r["acc"][k0 : k0 + 1], k1 - k0 + 1, axis=0))
+    # The model-only prediction over 0.5 s (about 0.1 m travelled) stays within a few millimetres; the
+    # heading drifts with r_hat's lag error (measured 1.7 deg printed, 0.6 deg doubled).
+    assert np.hypot(*(r["pose"][k1, :2] - r["s"][k1, :2])) < 0.005
+    assert abs(np.angle(np.exp(1j * (r["pose"][k1, 2] - r["s"][k1, 2])))) < math.radians(psi_bound_deg)
+    # Recovered: 5 s after resuming, within 1 % of the amplitude of the uninterrupted estimates.
+    w = window(r, t1 + 5.0)
+    assert np.all(np.abs(r["acc"][w] - ref["acc"][w]).max(axis=0) <= 0.01 * AMP_ACCEL)
+    assert np.abs(r["vel"][w] - ref["vel"][w]).max() <= 5e-4
+
+
+def test_coast_zero_and_negative_dt() -> None:
+    eso = ExtendedStateObserver(P, PRINTED)
+    eso.reset(1.0, 2.0, 0.5)
+    eso.coast(10.0, 0.1, 0.0)  # nothing happens
+    assert np.array_equal(eso.pose, [1.0, 2.0, 0.5]) and not eso.velocity.any()
+    with pytest.raises(ValueError):
+        eso.coast(10.0, 0.1, -0.01)
+    with pytest.raises(ValueError):
+        eso.update(1.0, 2.0, 0.5, 10.0, 0.1, 0.0)
+
+
+# --------------------------------------------------------------------------------------- frames, steps
+
+
+def test_estimates_do_not_depend_on_the_world_heading() -> None:
+    """Rotating the whole world (so the heading wraps at different times) leaves body-frame estimates alone.
+
+    This checks the heading-error wrap and the rotation of world increments into the body frame.
+    """
+    times = sample_times(40.0)
+    ref = run_eso(DOUBLED, times=times)
+    for offset in (3.0, -2.0, math.pi):
+        r = run_eso(DOUBLED, times=times, heading_offset=offset)
+        assert np.allclose(r["vel"], ref["vel"], atol=1e-9)
+        assert np.allclose(r["acc"], ref["acc"], atol=1e-9)
+        assert np.allclose(
+            np.angle(np.exp(1j * (r["pose"][:, 2] - ref["pose"][:, 2] - offset))), 0, atol=1e-9
+        )
+
+
+def test_irregular_sampling() -> None:
+    """Frame times jittering between 15 and 25 ms (camera timing) do not degrade the estimates."""
+    rng = np.random.default_rng(11)
+    times = np.concatenate([[0.0], np.cumsum(rng.uniform(0.015, 0.025, 7000))])
+    r = run_eso(DOUBLED, times=times[times <= T_END])
+    assert np.all(rms_ratio(r) <= 0.35)
+    assert np.all(np.abs(rms_ratio(r) - rms_ratio(cached_run(DOUBLED))) <= 0.01)
+
+
+def test_sub_steps_are_converged() -> None:
+    """The 5 ms Euler sub-step is fine enough: 1 ms sub-steps change the estimates negligibly."""
+    times = sample_times(30.0)
+    coarse, fine = run_eso(DOUBLED, times=times), run_eso(DOUBLED, times=times, max_step_s=0.001)
+    assert np.all(np.abs(coarse["acc"] - fine["acc"]).max(axis=0) <= 0.01 * AMP_ACCEL)
+    assert np.abs(coarse["vel"] - fine["vel"]).max() < 5e-4  # m/s or rad/s, against 0.23 m/s
+
+
+def test_first_update_initialises_and_reset_clears() -> None:
+    eso = ExtendedStateObserver(P, DOUBLED)
+    eso.update(1.0, -2.0, 4.0, 10.0, 0.0, 0.02)  # no reset yet: this measurement initialises
+    assert eso.pose == pytest.approx([1.0, -2.0, 4.0 - 2 * math.pi])
+    assert not eso.velocity.any() and not eso.disturbance_accel.any()
+    for _ in range(50):
+        eso.update(1.0, -2.0, 4.0, 10.0, 0.3, 0.02)
+    assert eso.velocity.any() and eso.disturbance_accel.any()
+    eso.reset(0.5, 0.5, -math.pi)
+    assert eso.pose == pytest.approx([0.5, 0.5, math.pi])  # heading wrapped to (-pi, pi]
+    assert not eso.velocity.any() and not eso.disturbance_accel.any() and not eso.disturbance_force.any()
