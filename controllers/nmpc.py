@@ -17,7 +17,7 @@ previous solution. A failed solve returns the previous solution shifted, flagged
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -55,7 +55,6 @@ class NmpcResult:
     solve_time_s: float
     iterations: int
     cost: float
-    extra: dict = field(default_factory=dict)
 
 
 class Nmpc:

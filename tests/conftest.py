@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -16,3 +18,10 @@ SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
 @pytest.fixture
 def root() -> Path:
     return ROOT
+
+
+def run_twin(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """The ``twin`` command as a user runs it: a subprocess in the project root."""
+    return subprocess.run(
+        [sys.executable, "-m", "twin.cli", *args], capture_output=True, text=True, cwd=ROOT, timeout=timeout
+    )

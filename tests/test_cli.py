@@ -2,20 +2,11 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
-from conftest import ROOT
-
-
-def twin(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "twin.cli", *args], capture_output=True, text=True, cwd=ROOT, timeout=120
-    )
+from conftest import run_twin
 
 
 def test_drive_prints_where_the_vehicle_went() -> None:
-    res = twin("drive", "scenarios/paper_curve_1obs.toml", "--seconds", "10", "--fins", "20", "20")
+    res = run_twin("drive", "scenarios/paper_curve_1obs.toml", "--seconds", "10", "--fins", "20", "20")
     assert res.returncode == 0, res.stderr
     end = next(line for line in res.stdout.splitlines() if line.startswith("end"))
     x = float(end.split()[2])
@@ -29,7 +20,7 @@ def test_drive_bad_input_exits_2_with_one_line() -> None:
         ("drive", "scenarios/pool_line.toml", "--set", "vehicle.bogus=1"),
         ("drive", "scenarios/pool_line.toml", "--set", "novalue"),
     ):
-        res = twin(*args)
+        res = run_twin(*args)
         assert res.returncode == 2, (args, res.stderr)
         assert len(res.stderr.strip().splitlines()) == 1, res.stderr
         assert res.stdout == ""

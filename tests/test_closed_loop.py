@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 
 import pytest
-from conftest import ROOT
+from conftest import ROOT, run_twin
 
 from twin.loop import ClosedLoop, timeseries_columns
 from twin.scenario import load_scenario
@@ -51,15 +49,9 @@ def test_without_avoidance_the_crossing_obstacle_collides() -> None:
     assert s["collisions"] >= 1
 
 
-def twin(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "twin.cli", *args], capture_output=True, text=True, cwd=ROOT, timeout=300
-    )
-
-
 def test_twin_run_writes_summary_and_timeseries(tmp_path) -> None:
     out = tmp_path / "run"
-    res = twin("run", "scenarios/pool_line.toml", "--out", str(out), "--seed", "3")
+    res = run_twin("run", "scenarios/pool_line.toml", "--out", str(out), "--seed", "3")
     assert res.returncode == 0, res.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) == SUMMARY_KEYS and summary["seed"] == 3
@@ -81,7 +73,7 @@ def test_twin_run_writes_summary_and_timeseries(tmp_path) -> None:
     ],
 )
 def test_twin_run_bad_input_exits_2_with_one_line(args, tmp_path) -> None:
-    res = twin(*args, "--out", str(tmp_path / "o"))
+    res = run_twin(*args, "--out", str(tmp_path / "o"))
     assert res.returncode == 2, res.stderr
     assert len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert not (tmp_path / "o").exists()

@@ -11,17 +11,10 @@ from conftest import ROOT, SCENARIOS
 
 from twin import Twin, load_scenario
 from twin.scenario import scenario_from_dict
+from twin.sim import mujoco_warnings
 from twin.world import rigid_body_inertia
 
 RAW_SCENES = [ROOT / "models" / "ubvms" / "scene.xml", ROOT / "models" / "pool" / "pool.xml"]
-
-
-def _no_warnings(data: mujoco.MjData) -> dict[str, int]:
-    return {
-        name: int(data.warning[int(m)].number)
-        for name, m in mujoco.mjtWarning.__members__.items()
-        if int(m) < len(data.warning) and data.warning[int(m)].number
-    }
 
 
 @pytest.mark.parametrize("path", RAW_SCENES, ids=lambda p: p.parent.name + "/" + p.name)
@@ -35,7 +28,7 @@ def test_raw_scene_steps_10s_under_random_controls(path) -> None:
         if k % 100 == 0 and model.nu:
             data.ctrl[:] = rng.uniform(lo, hi)
         mujoco.mj_step(model, data)
-    assert _no_warnings(data) == {}
+    assert mujoco_warnings(data) == {}
     assert np.all(np.isfinite(data.qpos))
 
 

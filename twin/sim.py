@@ -223,9 +223,14 @@ class Twin:
 
     def mujoco_warnings(self) -> dict[str, int]:
         """MuJoCo's warning counters that are non-zero, by name."""
-        out = {}
-        for name, member in mujoco.mjtWarning.__members__.items():
-            idx = int(member)
-            if idx < len(self.data.warning) and self.data.warning[idx].number:
-                out[name] = int(self.data.warning[idx].number)
-        return out
+        return mujoco_warnings(self.data)
+
+
+def mujoco_warnings(data: mujoco.MjData) -> dict[str, int]:
+    """The non-zero warning counters of any MjData, by name."""
+    out = {}
+    for name, member in mujoco.mjtWarning.__members__.items():
+        idx = int(member)
+        if idx < len(data.warning) and data.warning[idx].number:
+            out[name] = int(data.warning[idx].number)
+    return out
