@@ -20,6 +20,8 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from controllers.model import ModelParams
+
 # Consecutive waypoints closer than this would give a zero chord, i.e. a repeated knot of the
 # chord-length parameter, which the spline cannot represent.
 _MIN_CHORD_M = 1e-6
@@ -242,13 +244,19 @@ class SplinePath:
         return np.column_stack((x, y, psi))
 
     def reached_end(self, x: float, y: float, s: float, tolerance_m: float) -> bool:
-        """Goal test: True within tolerance_m (m) of the end point, or once s (m) has passed the end.
+        """Goal test: True within tolerance_m (m) of the end point, or once s (m), the closest
+        path point, has passed the end with (x, y) within tolerance_m of the path.
 
         Accepting a passed end matters: a vehicle a little off the path may never come within
-        the tolerance of the end point, and with the extended reference it keeps going.
+        the tolerance of the end point, and with the extended reference it keeps going. A
+        vehicle still evading when it passes the end (far off the path) has not arrived; it
+        goes on along the extension until it is back on the path.
         """
         near = math.hypot(x - float(self._end[0]), y - float(self._end[1])) <= tolerance_m
-        return bool(near or s >= self.length)
+        if near or s < self.length:
+            return bool(near)
+        px, py, _ = self.point(s)
+        return bool(math.hypot(x - px, y - py) <= tolerance_m)
 
 
 def progress_target(s_closest: float, s_target: float, step_m: float, lead_m: float) -> float:
@@ -264,3 +272,48 @@ def progress_target(s_closest: float, s_target: float, step_m: float, lead_m: fl
     if lead_m <= 0.0:
         return s_closest
     return max(s_closest, min(s_target + step_m, s_closest + lead_m))
+
+
+def horizon_reference(
+    path_ref: np.ndarray, speed_mps: float, ts_s: float, model: ModelParams, sway_force_n: float = 0.0
+) -> np.ndarray:
+    """The NMPC's state reference [x, y, psi, u, v, r] over the horizon, one the vehicle can follow.
+
+    The vehicle has no sway actuator, so while it turns at yaw rate r its sway settles at
+    v = (tau_dv - m11 u r) / d22 (the sway row of eq. 1 in steady state), and to stay on the
+    path its heading must lead the tangent by the sideslip angle beta = atan2(v, u). A
+    reference with v = 0 and psi = tangent (the literal reading of the paper) asks for a state
+    the vehicle cannot hold in a turn or under a sway disturbance; with Qv = 800 the NMPC then
+    trades path error for less sway and runs on the outside of every curve (measured on the
+    twin: 5 cm mean, -0.22 m x curvature, with no disturbance at all; 1.3 cm with this one).
+    Sway is limited to 0.9 of the speed (a sideslip of 64 degrees), far beyond what the paper's
+    disturbance needs.
+
+    Args:
+        path_ref: (n + 1, 3) path points [x m, y m, tangent rad] for stages 1..n+1, as from
+            SplinePath.reference (the extra row gives the last stage's yaw rate).
+        speed_mps: desired surge speed (m/s).
+        ts_s: NMPC step (s).
+        model: the controller's model (m11, d22 used).
+        sway_force_n: estimated sway disturbance (N, body frame; 0 without an ESO).
+
+    Returns:
+        (n, 6) reference for stages 1..n; u and v make up speed_mps over ground.
+    """
+    path_ref = np.asarray(path_ref, dtype=float)
+    r = np.diff(path_ref[:, 2]) / ts_s
+    # The reference points advance at speed_mps along the path, so that is the vehicle's speed
+    # over ground: u = sqrt(U^2 - v^2). v depends on u; the fixed point converges in a few steps
+    # (|dv/du| = m11 |r| / d22 < 1 for any yaw rate the fins reach).
+    u = np.full_like(r, speed_mps)
+    for _ in range(4):
+        v = np.clip((sway_force_n - model.m11 * u * r) / model.d22, -0.9 * speed_mps, 0.9 * speed_mps)
+        u = np.sqrt(speed_mps**2 - v**2)
+    beta = np.arctan2(v, u)
+    xref = np.empty((len(r), 6))
+    xref[:, :2] = path_ref[:-1, :2]
+    xref[:, 2] = path_ref[:-1, 2] - beta
+    xref[:, 3] = u
+    xref[:, 4] = v
+    xref[:, 5] = r
+    return xref

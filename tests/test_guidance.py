@@ -11,10 +11,11 @@ import math
 
 import numpy as np
 import pytest
-from scipy.integrate import quad
+from scipy.integrate import quad, solve_ivp
 from scipy.interpolate import CubicSpline
 
-from controllers.guidance import SplinePath
+from controllers.guidance import SplinePath, horizon_reference
+from controllers.model import ModelParams, state_derivative
 
 # PAPER.md section 7: our reconstruction of the paper's curved path.
 PAPER_WAYPOINTS = [(0.0, 0.0), (2.0, 0.0), (4.0, 0.6), (5.6, 1.9), (6.3, 3.6), (6.0, 5.6), (5.2, 7.6)]
@@ -240,8 +241,12 @@ def test_reached_end(paper_path: SplinePath) -> None:
     L = paper_path.length
     assert paper_path.reached_end(xe + 0.1, ye, L - 0.3, tolerance_m=0.2)  # within tolerance
     assert not paper_path.reached_end(xe + 0.3, ye, L - 0.3, tolerance_m=0.2)  # short, outside tolerance
-    assert paper_path.reached_end(xe + 2.0, ye + 1.0, L, tolerance_m=0.2)  # passed the end, off the point
-    assert paper_path.reached_end(xe + 2.0, ye + 1.0, L + 1.5, tolerance_m=0.2)
+    # Passed the end on the extension, off the end point but on the path: arrived.
+    xa, ya, pa = paper_path.point(L + 1.5)
+    off = (-math.sin(pa), math.cos(pa))  # unit normal, left of the path
+    assert paper_path.reached_end(xa + 0.15 * off[0], ya + 0.15 * off[1], L + 1.5, tolerance_m=0.2)
+    # Passed the end but still 0.5 m off the path (mid-evasion): not yet.
+    assert not paper_path.reached_end(xa + 0.5 * off[0], ya + 0.5 * off[1], L + 1.5, tolerance_m=0.2)
     assert not paper_path.reached_end(0.0, 0.0, 0.0, tolerance_m=0.2)
     # Driving along the extension a little off the path: closest() then reached_end() fires.
     s, _ = paper_path.closest(*paper_path.point(L + 0.5)[:2], s_hint=L - 0.5)
@@ -278,3 +283,42 @@ def test_non_repeated_return_to_start_is_fine() -> None:
     # A closed loop repeats a waypoint but not consecutively: allowed.
     path = SplinePath([(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 0.0)])
     assert path.point(path.length)[:2] == pytest.approx((0.0, 0.0), abs=1e-9)
+
+
+def _circle_reference(radius: float, speed: float, ts: float, n: int) -> np.ndarray:
+    """Path points and tangents on a counter-clockwise circle about the origin, stages 1..n+1."""
+    theta = speed * ts * np.arange(1, n + 2) / radius
+    return np.column_stack((radius * np.cos(theta), radius * np.sin(theta), theta + math.pi / 2))
+
+
+@pytest.mark.parametrize(("radius", "sway_force"), [(2.0, 0.0), (1.2, 0.0), (3.0, 0.4), (1.5, -0.4)])
+def test_horizon_reference_is_a_state_the_vehicle_can_hold(radius: float, sway_force: float) -> None:
+    """Started in the reference state with the inputs that balance surge and yaw, the paper's model
+    (integrated by scipy) stays on the circle for the whole 5 s horizon; the naive reference
+    (v = 0, psi = tangent) drifts off it by centimetres."""
+    p, speed, ts, n = ModelParams(), 0.2, 0.2, 25
+    d = (0.0, sway_force, 0.0)
+    xref = horizon_reference(_circle_reference(radius, speed, ts, n), speed, ts, p, sway_force)
+    assert xref.shape == (n, 6)
+    u, v, r = xref[0, 3:]
+    assert r == pytest.approx(speed / radius, rel=1e-9)
+    np.testing.assert_allclose(np.hypot(xref[:, 3], xref[:, 4]), speed, rtol=1e-9)  # over ground
+    # Course = heading + sideslip = the tangent.
+    np.testing.assert_allclose(
+        xref[:, 2] + np.arctan2(xref[:, 4], xref[:, 3]),
+        np.arange(1, n + 1) * speed * ts / radius + math.pi / 2,
+        atol=1e-12,
+    )
+
+    def drift(x0: np.ndarray) -> float:
+        f_u = p.d11 * x0[3] - p.m22 * x0[4] * x0[5]  # surge and yaw rows in balance
+        f_r = p.d33 * x0[5] - (p.m11 - p.m22) * x0[3] * x0[4]
+        sol = solve_ivp(
+            lambda t, s: state_derivative(s, (f_u, f_r), d, p), (0.0, 5.0), x0, rtol=1e-10, atol=1e-12
+        )
+        return float(np.max(np.abs(np.hypot(sol.y[0], sol.y[1]) - radius)))
+
+    assert drift(xref[0]) < 2e-3
+    naive = xref[0].copy()
+    naive[2], naive[4] = xref[0, 2] + math.atan2(v, u), 0.0
+    assert drift(naive) > 5 * drift(xref[0]) + 5e-3

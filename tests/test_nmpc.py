@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from controllers.allocation import FinMap
-from controllers.guidance import SplinePath, progress_target
+from controllers.guidance import SplinePath, horizon_reference, progress_target
 from controllers.model import ModelParams, discrete_step
 from controllers.nmpc import Nmpc, NmpcConfig
 
@@ -28,9 +28,7 @@ def closed_loop_on_model(
         s, _ = path.closest(x[0], x[1], s_hint=s)
         s_ref = progress_target(s, s_ref, 0.2 * cfg.ts_s, lead_m)
         ref = path.reference(s_ref, cfg.horizon + 1, 0.2 * cfg.ts_s, psi_near=x[2])
-        xref = np.zeros((cfg.horizon, 6))
-        xref[:, :3] = ref[:-1]
-        xref[:, 3] = 0.2
+        xref = horizon_reference(ref, 0.2, cfg.ts_s, PARAMS)
         if obstacle is None:
             now, pred, r_th = np.zeros((0, 2)), np.zeros((0, cfg.horizon, 2)), np.zeros(0)
         else:

@@ -19,7 +19,7 @@ import numpy as np
 
 from controllers.allocation import FinMap
 from controllers.eso import EsoGains, ExtendedStateObserver
-from controllers.guidance import SplinePath, progress_target
+from controllers.guidance import SplinePath, horizon_reference, progress_target
 from controllers.model import ModelParams
 from controllers.nmpc import Nmpc, NmpcConfig
 from controllers.tracking import ObstacleTracker, TrackingConfig
@@ -188,10 +188,7 @@ class ClosedLoop:
                 s_est, _ = self.path.closest(x_m, y_m, s_hint=s_est)
                 s_ref = progress_target(s_est, s_ref, u_ref * ts, c.reference_lead_m)
                 ref3 = self.path.reference(s_ref, c.np + 1, u_ref * ts, psi_near=psi_m)
-                xref = np.zeros((c.np, 6))
-                xref[:, :3] = ref3[:-1]
-                xref[:, 3] = u_ref
-                xref[:, 5] = np.diff(ref3[:, 2]) / ts
+                xref = horizon_reference(ref3, u_ref, ts, self.params, d_hat[1])
                 self.tracker.predict(t)
                 ids = sorted(self.tracker.tracks)
                 if ids:

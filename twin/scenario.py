@@ -217,9 +217,10 @@ class ControllerConfig:
     r_th_m: float = _f(1.0, "base safety radius r_th (m)", gt=0.0)
     r_th_growth: float = _f(10.0, "r_th,i = r_th + growth * delta_i (paper: 10)", ge=0.0)
     reference_lead_m: float = _f(
-        2.0,
+        0.0,
         "how far the horizon reference may run ahead of the closest path point (m); 0 = the paper's "
-        "closest-point target, which never passes a static obstacle",
+        "closest-point target, which never passes a static obstacle on the path (set e.g. 2.0 then; "
+        "it makes the vehicle cut corners)",
         ge=0.0,
     )
     eso_gains: str = _f(
