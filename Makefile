@@ -33,6 +33,7 @@ lint: $(VENV)/.installed-test
 bench: $(VENV)/.installed
 	$(BIN)/python bench/bench_physics.py
 	$(BIN)/python bench/bench_physics.py --integrator rk4
+	$(BIN)/python bench/bench_sensors.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache build *.egg-info

@@ -15,10 +15,13 @@ first two measured positions rather than an arbitrary zero that would be extrapo
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
+from scipy.optimize import linear_sum_assignment
 
 # Sonar measures position only.
 _H = np.hstack([np.eye(2), np.zeros((2, 2))])
@@ -28,11 +31,23 @@ _H = np.hstack([np.eye(2), np.zeros((2, 2))])
 class TrackingConfig:
     """Tuning of the obstacle filters and of the robust radius (SI units)."""
 
-    accel_std: float = 0.02  # white-acceleration process noise (m/s^2) of the constant-velocity model
+    accel_std: float = 0.04  # white-acceleration process noise (m/s^2) of the constant-velocity model
     meas_std_m: float = 0.05  # position measurement noise std (m)
     r_th_m: float = 1.0  # base safety radius r_th (m)
     growth: float = 10.0  # r_th,i = r_th + growth * delta_i (paper: 10), 1/m since delta is in m^2
+    # Upper bound of r_th,i (m); inf = the paper's unbounded growth. A radius that grows past the
+    # vehicle leaves it where the logistic cost is flat, with no gradient to leave by.
+    r_th_max_m: float = math.inf
     init_velocity_std: float = 0.2  # velocity std of a track's first estimate (m/s)
+    # The two-scan velocity start needs this much time between the two measurements (s): a
+    # sector-scanning sonar sees an obstacle near the sector's edge at the end of one sweep and
+    # again at the start of the next, a fraction of a second later, and a finite difference over
+    # that gap is mostly noise (2 R / dt^2 in the velocity variance).
+    min_start_baseline_s: float = 1.0
+    # Manoeuvre detection: a measurement whose normalised innovation squared exceeds this
+    # restarts the track from its last two measurements (the two-scan start again). None = off.
+    # 13.8 is the chi-square 99.9 % point for 2 degrees of freedom.
+    maneuver_nis: float | None = None
 
 
 def _transition(dt: float) -> np.ndarray:
@@ -83,6 +98,8 @@ class ObstacleTrack:
         self._first_z = z1  # kept for the two-scan velocity start
         self._first_t = float(t)
         self._velocity_started = False
+        self._last_z, self._last_z_t = z1, float(t)  # the latest measurement (manoeuvre restarts)
+        self.restarts = 0
         self.n_updates = 1
         self.last_update_t = float(t)
 
@@ -99,8 +116,9 @@ class ObstacleTrack:
     def update(self, z: tuple[float, float], t: float) -> None:
         """Absorb a sonar measurement z (m) of the position taken at time t (s).
 
-        The filter is first predicted to t. The second measurement of a track sets its velocity from
-        the two positions (two-scan start); later ones are ordinary Kalman updates. A measurement
+        The filter is first predicted to t. The first measurement at least min_start_baseline_s
+        after the track's first sets its velocity from the two positions (two-scan start); the
+        others are ordinary Kalman updates. A measurement
         stamped before the filter's time (the filter was already predicted past t) is related to the
         current state through the constant-velocity model, z = p - lag v, instead of being applied
         as if it were taken now, which would bias the position by v * lag.
@@ -109,7 +127,7 @@ class ObstacleTrack:
         z = np.asarray(z, dtype=float).reshape(2)
         t = float(t)
         lag = self._t - t  # >= 0: how far the filter's time is past the measurement's
-        if not self._velocity_started and t > self._first_t:
+        if not self._velocity_started and t - self._first_t >= self.cfg.min_start_baseline_s:
             self._start_velocity(z, t, lag)
         else:
             # A repeat at or before the first stamp carries no velocity information, so it is a
@@ -120,11 +138,28 @@ class ObstacleTrack:
                 # The process noise between the measurement and now enters as extra measurement
                 # noise (its correlation with the current state is neglected: lags are short).
                 r = self._r + _process_noise(lag, self.cfg.accel_std)[:2, :2]
-                self.kf.update(z.reshape(2, 1), R=r, H=h)
             else:
-                self.kf.update(z.reshape(2, 1))
+                h, r = _H, self._r
+            if self._manoeuvre(z, h, r) and t - self._last_z_t >= self.cfg.min_start_baseline_s:
+                # The obstacle changed its motion (e.g. started moving): a constant-velocity filter
+                # confident in the old velocity would need many scans to follow, so restart it
+                # from the last two measurements.
+                self._first_z, self._first_t = self._last_z, self._last_z_t
+                self._start_velocity(z, t, lag)
+                self.restarts += 1
+            else:
+                self.kf.update(z.reshape(2, 1), R=r, H=h)
+        self._last_z, self._last_z_t = z, t
         self.n_updates += 1
         self.last_update_t = max(self.last_update_t, t)
+
+    def _manoeuvre(self, z: np.ndarray, h: np.ndarray, r: np.ndarray) -> bool:
+        """True if z is implausible under the filter: normalised innovation squared above the gate."""
+        if self.cfg.maneuver_nis is None:
+            return False
+        y = z - (h @ self.kf.x)[:, 0]
+        s = h @ self.kf.P @ h.T + r
+        return float(y @ np.linalg.solve(s, y)) > self.cfg.maneuver_nis
 
     def _start_velocity(self, z2: np.ndarray, t2: float, lag: float) -> None:
         """Two-scan start: state and covariance at t2 from z1 (at t1) and z2, then predicted by lag.
@@ -154,6 +189,11 @@ class ObstacleTrack:
     # ------------------------------------------------------------------ estimates
 
     @property
+    def time(self) -> float:
+        """The time (s) the filter's state refers to."""
+        return self._t
+
+    @property
     def position(self) -> np.ndarray:
         """Estimated position (m), shape (2,), at the filter's latest time."""
         return self.kf.x[:2, 0].copy()
@@ -175,8 +215,8 @@ class ObstacleTrack:
 
     @property
     def r_th(self) -> float:
-        """Robust safety radius r_th,i = r_th + growth * delta_i (m)."""
-        return self.cfg.r_th_m + self.cfg.growth * self.delta
+        """Robust safety radius r_th,i = min(r_th + growth * delta_i, r_th_max) (m)."""
+        return min(self.cfg.r_th_m + self.cfg.growth * self.delta, self.cfg.r_th_max_m)
 
     def predict_horizon(self, n: int, ts: float, use_prior: bool = True) -> np.ndarray:
         """Obstacle positions (m) over the horizon, shape (n, 2): p + k ts v for k = 1..n (eq. 17).
@@ -192,15 +232,18 @@ class ObstacleTrack:
 
 
 class ObstacleTracker:
-    """Tracks keyed by obstacle id (ideal sensors deliver ids; a detector will associate later).
+    """Tracks keyed by id. Ideal sensors deliver obstacle ids (``update``); a real sonar delivers
+    anonymous detections, which ``associate`` assigns to tracks (gated nearest neighbour, one
+    detection per track, solved as an assignment problem) or starts new tracks from.
 
-    Tracks are never dropped here: an obstacle no longer measured keeps a growing r_th, and what to
-    do with it is the caller's decision.
+    Tracks are dropped only on request (``drop_stale``): an obstacle no longer measured keeps a
+    growing r_th, and what to do with it is the caller's decision.
     """
 
     def __init__(self, cfg: TrackingConfig) -> None:
         self.cfg = cfg
         self._tracks: dict[int, ObstacleTrack] = {}
+        self._next_id = 0
 
     def predict(self, t: float) -> None:
         """Predict all tracks to time t (s); call once per control cycle."""
@@ -216,8 +259,48 @@ class ObstacleTracker:
             track = self._tracks.get(oid)
             if track is None:
                 self._tracks[oid] = ObstacleTrack(self.cfg, z, t)
+                self._next_id = max(self._next_id, oid + 1)
             else:
                 track.update(z, t)
+
+    def associate(self, detections: Sequence[tuple[float, float, float]], gate_m: float) -> list[int]:
+        """Absorb anonymous detections (x m, y m, stamp s), e.g. one sonar scan's.
+
+        Each detection is compared with every track's position extrapolated to the detection's
+        stamp; the pairing that minimises the summed distance (scipy's linear_sum_assignment) is
+        kept where a pair is closer than gate_m (m). Every other detection starts a new track.
+
+        Returns:
+            The track id each detection went to, in order.
+        """
+        ids = sorted(self._tracks)
+        out = [-1] * len(detections)
+        if ids and detections:
+            cost = np.empty((len(detections), len(ids)))
+            for j, oid in enumerate(ids):
+                tr = self._tracks[oid]
+                for i, (x, y, t) in enumerate(detections):
+                    p = tr.position + (float(t) - tr.time) * tr.velocity
+                    cost[i, j] = math.hypot(x - p[0], y - p[1])
+            rows, cols = linear_sum_assignment(cost)
+            for i, j in zip(rows, cols, strict=True):
+                if cost[i, j] <= gate_m:
+                    x, y, t = detections[i]
+                    self._tracks[ids[j]].update((x, y), t)
+                    out[i] = ids[j]
+        for i, (x, y, t) in enumerate(detections):
+            if out[i] < 0:
+                out[i] = self._next_id
+                self._tracks[self._next_id] = ObstacleTrack(self.cfg, (x, y), t)
+                self._next_id += 1
+        return out
+
+    def drop_stale(self, t: float, max_age_s: float) -> list[int]:
+        """Drop the tracks not updated for more than max_age_s (s) at time t (s); their ids."""
+        gone = [oid for oid, tr in self._tracks.items() if t - tr.last_update_t > max_age_s]
+        for oid in gone:
+            del self._tracks[oid]
+        return gone
 
     @property
     def tracks(self) -> dict[int, ObstacleTrack]:

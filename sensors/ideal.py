@@ -8,22 +8,60 @@ once per scan.
 from __future__ import annotations
 
 import math
+from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 
+from sensors.measurements import PoseMeasurement
+
 
 class IdealPoseCamera:
-    """Overhead camera: pose = truth + N(0, std^2) per axis, one measurement per frame."""
+    """Overhead camera: pose = truth + N(0, std^2) per axis, one measurement per frame.
 
-    def __init__(self, noise_std: tuple[float, float, float], rng: np.random.Generator) -> None:
+    The same clock interface as the rendered camera (sensors/camera.py): ``capture(t)`` takes a
+    frame of the true pose given by ``pose_fn``; ``deliver(t)`` hands out the frames whose
+    latency has passed.
+    """
+
+    def __init__(
+        self,
+        noise_std: tuple[float, float, float],
+        rng: np.random.Generator,
+        pose_fn: Callable[[], np.ndarray] | None = None,
+        latency_s: float = 0.0,
+    ) -> None:
         self.noise_std = np.asarray(noise_std, dtype=float)
         self._rng = rng
+        self._pose_fn = pose_fn
+        self.latency_s = latency_s
+        self._pending: deque[PoseMeasurement] = deque()
         self.frames = 0
+        self.detections = 0
+        self.misses = 0  # an ideal camera never misses
 
     def measure(self, x: float, y: float, psi: float) -> np.ndarray:
         """[x m, y m, psi rad] measured from the true pose."""
         self.frames += 1
+        self.detections += 1
         return np.array([x, y, psi]) + self._rng.normal(0.0, 1.0, 3) * self.noise_std
+
+    def measure_now(self) -> np.ndarray:
+        """A measurement of the current true pose (needs pose_fn)."""
+        if self._pose_fn is None:
+            raise ValueError("IdealPoseCamera.measure_now needs the pose_fn given at construction")
+        return self.measure(*self._pose_fn()[:3])
+
+    def capture(self, t: float) -> None:
+        """Take a frame at time t (s); delivered latency_s later."""
+        self._pending.append(PoseMeasurement(t, t + self.latency_s, self.measure_now()))
+
+    def deliver(self, t: float) -> list[PoseMeasurement]:
+        """The frames whose delivery time has come by t (s), oldest first."""
+        out = []
+        while self._pending and self._pending[0].t_deliver <= t + 1e-9:
+            out.append(self._pending.popleft())
+        return out
 
 
 class IdealSonar:

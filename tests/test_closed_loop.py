@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 
+import numpy as np
 import pytest
 from conftest import ROOT, run_twin
 
@@ -14,6 +15,7 @@ from twin.scenario import load_scenario
 SUMMARY_KEYS = {
     "success", "reached_goal", "collisions", "contacts", "clearance_m", "travelled_m", "path_length_m",
     "cross_track_m", "nmpc_ms", "nmpc_failures", "sim_s", "wall_s", "realtime_factor", "seed", "scenario",
+    "sensors",
 }  # fmt: skip
 WALL_KEYS = {"wall_s", "realtime_factor", "nmpc_ms"}
 
@@ -24,6 +26,8 @@ def one_obstacle_run() -> dict:
 
 
 def test_paper_curve_1obs_succeeds(one_obstacle_run: dict) -> None:
+    """The whole method on the scenario's realistic sensors: the pose from rendered frames, the
+    obstacle from a scanning sonar."""
     s = one_obstacle_run
     assert set(s) == SUMMARY_KEYS
     assert s["success"] and s["reached_goal"]
@@ -31,6 +35,63 @@ def test_paper_curve_1obs_succeeds(one_obstacle_run: dict) -> None:
     assert s["clearance_m"] > 0.0
     assert s["nmpc_failures"] == 0
     assert s["travelled_m"] >= s["path_length_m"] - 0.5
+    cam, son = s["sensors"]["camera"], s["sensors"]["sonar"]
+    assert cam["mode"] == "rendered" and son["mode"] == "scanning"
+    # 10 frames/s over the run, every one found, sub-centimetre against the truth.
+    assert cam["frames"] == pytest.approx(10 * s["sim_s"], abs=2) and cam["misses"] == 0
+    assert max(cam["pose_rms"]["x_m"], cam["pose_rms"]["y_m"]) < 0.01 and cam["pose_rms"]["psi_deg"] < 1.0
+    # Full turns of 100 pings at 27.63 ms; the obstacle tracked, no false track.
+    assert son["scan_period_s"] == pytest.approx(100 * (2 * 4.0 / 1500 + 0.0223))
+    assert son["scans"] == int(s["sim_s"] / son["scan_period_s"] + 1e-9)
+    assert son["pings"] == pytest.approx(100 * s["sim_s"] / son["scan_period_s"], abs=1)
+    assert son["detections"] >= 5 and son["false_tracks"] == 0
+
+
+def test_a_camera_that_never_sees_the_marker_is_reported_not_fatal() -> None:
+    """Lost sensor data: every frame is a miss (heavy blur), the controller never gets a pose and
+    keeps the fins off; the run completes and says so."""
+    sc = load_scenario(
+        ROOT / "scenarios" / "pool_line.toml",
+        {"sensors.camera.blur_sigma_px": "8", "scenario.duration_s": "3"},
+    )
+    res = ClosedLoop(sc, seed=0).run()
+    s = res.summary
+    cam = s["sensors"]["camera"]
+    assert cam["frames"] == 31 and cam["misses"] == 31 and cam["detections"] == 0
+    assert s["sensors"]["control_cycles_without_pose"] == 16  # t = 0, 0.2, ..., 3.0 s
+    assert not s["reached_goal"] and s["nmpc_ms"]["median"] != s["nmpc_ms"]["median"]  # NaN: never solved
+    cols = res.columns
+    assert np.all(res.rows[:, [cols.index("fin_left_hz"), cols.index("fin_right_hz")]] == 0.0)
+
+
+def test_missed_frames_make_the_eso_coast() -> None:
+    """After a pose, a frame without the marker advances the ESO on its model alone."""
+    from controllers.eso import EsoGains, ExtendedStateObserver
+    from sensors.camera import CameraParams, OverheadCamera
+    from twin.loop import controller_model
+    from twin.sensing import PoseSensing
+    from twin.sim import Twin
+
+    sc = load_scenario(ROOT / "scenarios" / "paper_curve_1obs.toml")
+    tw = Twin(sc)
+    tw.reset(0)
+    eso = ExtendedStateObserver(controller_model(sc), EsoGains.bandwidth(3.6, 2.4, 2.4))
+    ps = PoseSensing(sc, tw, eso, seed=0)
+    tau = np.array([10.0, 0.0])
+    ps.capture(0.0, tw.truth())
+    ps.deliver(0.05, tau)
+    assert ps.initialised and ps.t_eso == 0.0
+    blind = OverheadCamera(tw.model, tw.data, CameraParams(blur_sigma_px=8.0), np.random.default_rng(0))
+    ps.close()
+    ps.camera = blind
+    u0 = eso.velocity[0]
+    ps.capture(0.1, tw.truth())
+    ps.deliver(0.15, tau)
+    blind.close()
+    assert blind.misses == 1
+    assert ps.t_eso == pytest.approx(0.1)  # the ESO moved on to the missed frame's time
+    assert eso.velocity[0] > u0  # coasting under 10 N of surge: the model accelerates it
+    np.testing.assert_allclose(ps.last_pose, tw.truth()[:3], atol=0.005)  # still the last real pose
 
 
 def test_same_seed_same_summary(one_obstacle_run: dict) -> None:

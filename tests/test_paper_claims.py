@@ -1,11 +1,15 @@
 """The paper's claims on the twin, as measured trends over seeds (PAPER.md section 7, Table 2).
 
 Each run is a full closed loop on the twin (MuJoCo physics, the ESOs, the KFs, the IPOPT NMPC);
-the runs are spread over the machine's cores.
+the runs are spread over the machine's cores. The claims are the paper's simulation results,
+so they run on the ideal sensors (the paper's simulation knows the pose and the obstacles up
+to noise); the scenarios' own realistic sensors (rendered camera, scanning sonar) are checked
+for success on every paper scenario as well.
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -39,25 +43,33 @@ def _run(job: tuple[str, int, tuple[tuple[str, str], ...]]) -> Run:
 
 
 def _run_all(jobs: list[tuple[str, int, tuple[tuple[str, str], ...]]]) -> dict:
-    with ProcessPoolExecutor(max_workers=max(1, min(len(jobs), os.cpu_count() or 1))) as pool:
+    # Spawned, not forked, workers: a fork inherits the parent's EGL/llvmpipe state (the camera
+    # tests render in this process) without its threads, and the child's renderer then hangs.
+    ctx = multiprocessing.get_context("spawn")
+    workers = max(1, min(len(jobs), os.cpu_count() or 1))
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         return dict(zip(jobs, pool.map(_run, jobs), strict=True))
 
 
-NO_PRIOR = (("controller.use_prior", "false"),)
+IDEAL = (("sensors.camera.mode", '"ideal"'), ("sensors.sonar.mode", '"ideal"'))
+NO_PRIOR = (*IDEAL, ("controller.use_prior", "false"))
+NO_ESO = (*IDEAL, ("controller.use_eso", "false"))
+REALISTIC = ()  # the scenario files' own sensors
 
 
 @pytest.fixture(scope="module")
 def runs() -> dict:
-    jobs = [(name, seed, ov) for name in CROWDED for seed in SEEDS for ov in ((), NO_PRIOR)]
-    jobs += [("paper_curve_1obs", seed, ()) for seed in (0, 1)]
-    jobs += [("paper_curve_1obs", 0, (("controller.use_eso", "false"),))]
+    jobs = [(name, seed, ov) for name in CROWDED for seed in SEEDS for ov in (IDEAL, NO_PRIOR)]
+    jobs += [("paper_curve_1obs", seed, IDEAL) for seed in (0, 1)]
+    jobs += [("paper_curve_1obs", 0, NO_ESO)]
+    jobs += [(name, seed, REALISTIC) for name in ("paper_curve_1obs", *CROWDED) for seed in (0, 1)]
     return _run_all(jobs)
 
 
 def test_eso_removes_the_path_error(runs: dict) -> None:
     """Fig. 5: without the ESO a persistent path error remains (measured 0.295 vs 0.064 m)."""
-    with_eso = runs["paper_curve_1obs", 0, ()].summary["cross_track_m"]["mean"]
-    without = runs["paper_curve_1obs", 0, (("controller.use_eso", "false"),)].summary["cross_track_m"]["mean"]
+    with_eso = runs["paper_curve_1obs", 0, IDEAL].summary["cross_track_m"]["mean"]
+    without = runs["paper_curve_1obs", 0, NO_ESO].summary["cross_track_m"]["mean"]
     assert without >= 3.0 * with_eso, f"without ESO {without:.3f} m, with {with_eso:.3f} m"
 
 
@@ -65,7 +77,7 @@ def test_eso_removes_the_path_error(runs: dict) -> None:
 def test_prior_gives_more_clearance_and_no_lower_success(runs: dict, name: str) -> None:
     """Table 2's trend over five seeds: the a-priori obstacle prediction keeps the vehicle farther
     from the obstacles and succeeds at least as often."""
-    prior = [runs[name, s, ()].summary for s in SEEDS]
+    prior = [runs[name, s, IDEAL].summary for s in SEEDS]
     held = [runs[name, s, NO_PRIOR].summary for s in SEEDS]
     clear_prior = np.mean([s["clearance_m"] for s in prior])
     clear_held = np.mean([s["clearance_m"] for s in held])
@@ -73,13 +85,16 @@ def test_prior_gives_more_clearance_and_no_lower_success(runs: dict, name: str) 
     assert sum(s["success"] for s in prior) >= sum(s["success"] for s in held)
 
 
+@pytest.mark.parametrize("sensors", ["ideal", "realistic"])
 @pytest.mark.parametrize("name", ["paper_curve_1obs", *CROWDED])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_every_paper_scenario_succeeds_and_returns_to_the_path(runs: dict, name: str, seed: int) -> None:
-    """The issue's target: success for seeds 0 and 1, and back on the path after each evasion:
-    within 20 s of each obstacle's closest approach the path error falls below 10 cm (a third
-    of the hull's radius; away from obstacles it averages 5 cm under the paper's disturbance)."""
-    run = runs[name, seed, ()]
+def test_every_paper_scenario_succeeds_and_returns_to_the_path(
+    runs: dict, name: str, seed: int, sensors: str
+) -> None:
+    """The target: success for seeds 0 and 1, and back on the path after each evasion: within
+    20 s of each obstacle's closest approach the path error falls below 10 cm (a third of the
+    hull's radius; away from obstacles it averages 5 cm under the paper's disturbance)."""
+    run = runs[name, seed, IDEAL if sensors == "ideal" else REALISTIC]
     s = run.summary
     assert s["success"] and s["collisions"] == 0 and s["contacts"] == 0 and s["nmpc_failures"] == 0
     for i in range(run.clearance.shape[1]):

@@ -339,6 +339,48 @@ BAD = [
         "must be >= 0",
         {"vehicle.d11": "-5"},
     ),
+    Bad(
+        "camera_mode",
+        BASE + '[sensors.camera]\nmode = "stereo"\n',
+        "sensors.camera.mode",
+        "'stereo'",
+        "must be one of 'ideal', 'rendered'",
+    ),
+    Bad(
+        "camera_too_wide",
+        BASE + "[sensors.camera]\nwidth = 4000\n",
+        "sensors.camera.width",
+        "4000",
+        "must be <= 1280",
+    ),
+    Bad(
+        "sonar_mode",
+        BASE + '[sensors.sonar]\nmode = "sidescan"\n',
+        "sensors.sonar.mode",
+        "'sidescan'",
+        "must be one of 'ideal', 'scanning'",
+    ),
+    Bad(
+        "sonar_step_and_period",
+        BASE + '[sensors.sonar]\nmode = "scanning"\nstep_deg = 1.8\nscan_period_s = 3.0\n',
+        "sensors.sonar.step_deg",
+        "1.8",
+        "set either step_deg or scan_period_s",
+    ),
+    Bad(
+        "sonar_sector_not_whole_steps",
+        BASE + '[sensors.sonar]\nmode = "scanning"\nsector_deg = 120.0\nstep_deg = 1.8\n',
+        "sensors.sonar.step_deg",
+        "1.8",
+        "is not a whole number of step_deg",
+    ),
+    Bad(
+        "sonar_period_too_short",
+        BASE + '[sensors.sonar]\nmode = "scanning"\nscan_period_s = 0.05\n',
+        "sensors.sonar.scan_period_s",
+        "0.05",
+        "outside [0.1, 10] deg",
+    ),
 ]
 
 

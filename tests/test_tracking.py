@@ -6,6 +6,8 @@ and of the filter's own model.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from filterpy.common import Q_discrete_white_noise
@@ -20,11 +22,11 @@ P0 = np.array([6.0, 3.0])  # m
 V_UNIFORM = np.array([-0.15, 0.03])  # m/s
 
 
-def _uniform_run(seed: int, n_scans: int) -> dict[str, np.ndarray]:
+def _uniform_run(seed: int, n_scans: int, accel_std: float = 0.04) -> dict[str, np.ndarray]:
     """A uniformly moving obstacle scanned every SCAN s with noise MEAS_STD, predicted every TS s."""
     rng = np.random.default_rng(seed)
     track: ObstacleTrack | None = None
-    vel_err, est_err, hold_err = [], [], []
+    vel_err, vel_sd, est_err, hold_err = [], [], [], []
     z_last = P0
     for k in range(n_scans * PER_SCAN + 1):
         t = k * TS
@@ -34,29 +36,45 @@ def _uniform_run(seed: int, n_scans: int) -> dict[str, np.ndarray]:
         if k % PER_SCAN == 0:
             z = truth + rng.normal(0.0, MEAS_STD, 2)
             if track is None:
-                track = ObstacleTrack(TrackingConfig(meas_std_m=MEAS_STD), (z[0], z[1]), t)
+                track = ObstacleTrack(
+                    TrackingConfig(meas_std_m=MEAS_STD, accel_std=accel_std), (z[0], z[1]), t
+                )
             else:
                 track.update((z[0], z[1]), t)
             z_last = z
             vel_err.append(np.linalg.norm(track.velocity - V_UNIFORM))
+            vel_sd.append(math.sqrt(np.trace(track.kf.P[2:, 2:])))
         elif track is not None and track.n_updates >= 2:
             # Between scans, once the track has a velocity: the filter's extrapolation against
             # holding the last measurement.
             est_err.append(np.linalg.norm(track.position - truth))
             hold_err.append(np.linalg.norm(z_last - truth))
-    return {"vel_err": np.array(vel_err), "est_err": np.array(est_err), "hold_err": np.array(hold_err)}
+    return {
+        "vel_err": np.array(vel_err),
+        "vel_sd": np.array(vel_sd),
+        "est_err": np.array(est_err),
+        "hold_err": np.array(hold_err),
+    }
 
 
-def test_uniform_motion_velocity_converges_and_beats_holding_the_measurement() -> None:
-    run = _uniform_run(seed=11, n_scans=30)
-    # vel_err[i] is after the (i+1)-th scan: from the 10th on, every estimate is within 0.03 m/s.
-    assert np.all(run["vel_err"][9:] < 0.03), run["vel_err"][9:]
+@pytest.mark.parametrize("accel_std", [0.02, 0.04])
+def test_uniform_motion_velocity_converges_and_beats_holding_the_measurement(accel_std: float) -> None:
+    """From the 10th scan on the velocity error stays within twice the filter's own velocity std
+    (and below 0.05 m/s), over five seeds its RMS is below that std (a consistent filter), and
+    the extrapolated position beats holding the last measurement. 0.04 m/s^2 is the scenarios'
+    default process noise, 0.02 a calmer one (measured: RMS 0.019 / 0.012 m/s)."""
+    run = _uniform_run(seed=11, n_scans=30, accel_std=accel_std)
+    late = slice(9, None)
+    assert np.all(run["vel_err"][late] < 2.0 * run["vel_sd"][late]), run["vel_err"][late]
+    assert np.all(run["vel_err"][late] < 0.05)
     rms_est = np.sqrt(np.mean(run["est_err"] ** 2))
     rms_hold = np.sqrt(np.mean(run["hold_err"] ** 2))
     assert rms_est < 0.5 * rms_hold, (rms_est, rms_hold)
     # Not one lucky seed: the RMS velocity error after 10 scans over several seeds.
-    errs = np.concatenate([_uniform_run(seed, 30)["vel_err"][9:] for seed in range(5)])
-    assert np.sqrt(np.mean(errs**2)) < 0.03
+    runs = [_uniform_run(seed, 30, accel_std) for seed in range(5)]
+    errs = np.concatenate([r["vel_err"][late] for r in runs])
+    sds = np.concatenate([r["vel_sd"][late] for r in runs])
+    assert np.sqrt(np.mean(errs**2)) < np.mean(sds)
 
 
 def test_r_th_grows_between_scans_shrinks_at_a_scan_and_keeps_growing_without_one() -> None:

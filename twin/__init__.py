@@ -8,6 +8,12 @@ tw.advance(5.0)
 tw.truth()          # [x, y, psi, u, v, r]
 """
 
+import os
+
+# Offscreen rendering (the overhead camera) through EGL: it works headless and on the CPU. Set
+# before anything imports mujoco, which picks its GL backend at import; a user's setting wins.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from twin.scenario import Scenario, ScenarioError, load_scenario
 from twin.sim import Twin
 

@@ -3,8 +3,9 @@
     twin physics -> sensors -> ESO / KF / guidance -> NMPC -> allocation -> fin commands
 
 Every stage runs on its own clock, counted in physics steps: physics (2 ms),
-camera frames, sonar scans and the control period Ts. The controller sees
-only measurements, never the truth; the truth goes to the metrics.
+camera frames (and their delivery latency), sonar pings and scans, and the
+control period Ts. The controller sees only measurements, never the truth;
+the truth goes to the metrics. twin/sensing.py holds the sensor hand-offs.
 """
 
 from __future__ import annotations
@@ -23,15 +24,18 @@ from controllers.guidance import SplinePath, horizon_reference, progress_target
 from controllers.model import ModelParams
 from controllers.nmpc import Nmpc, NmpcConfig
 from controllers.tracking import ObstacleTracker, TrackingConfig
-from sensors.ideal import IdealPoseCamera, IdealSonar
 from twin.metrics import SafetyMonitor, stats
-from twin.rng import component_rng
 from twin.scenario import Scenario
+from twin.sensing import ObstacleSensing, PoseSensing
 from twin.sim import Twin
 
 # The reference runs this far past the path's end, so the vehicle is not pulled to a stop
 # on the goal (PAPER.md section 7).
 PATH_EXTENSION_M = 5.0
+# Safety and clearance are sampled at 50 Hz, whatever the sensors' rates.
+METRICS_PERIOD_S = 0.02
+# A real sonar may report objects that are not obstacles; the NMPC gets this many spare slots.
+SPARE_OBSTACLE_SLOTS = 1
 
 
 @dataclass
@@ -76,7 +80,7 @@ def timeseries_columns(n_obstacles: int) -> list[str]:
 
 
 class ClosedLoop:
-    """One scenario run with the paper's stack on ideal sensors."""
+    """One scenario run with the paper's stack on the scenario's sensors."""
 
     def __init__(self, scenario: Scenario, seed: int | None = None) -> None:
         sc = scenario
@@ -101,9 +105,16 @@ class ClosedLoop:
         self.eso = ExtendedStateObserver(self.params, gains)
         self.tracker = ObstacleTracker(
             TrackingConfig(
-                accel_std=c.kf_accel_std, meas_std_m=c.kf_meas_std_m, r_th_m=c.r_th_m, growth=c.r_th_growth
+                accel_std=c.kf_accel_std,
+                meas_std_m=c.kf_meas_std_m,
+                r_th_m=c.r_th_m,
+                growth=c.r_th_growth,
+                r_th_max_m=c.r_th_max_m,
+                maneuver_nis=c.kf_maneuver_nis,
             )
         )
+        n_obs = len(sc.obstacles)
+        self.slots = max(1, n_obs if sc.sensors.sonar.mode == "ideal" else n_obs + SPARE_OBSTACLE_SLOTS)
         self.nmpc = Nmpc(
             NmpcConfig(
                 ts_s=c.ts_s,
@@ -115,40 +126,69 @@ class ClosedLoop:
                 q_cp=c.q_cp,
                 k=c.k,
                 solver=c.solver,
-                max_obstacles=max(1, len(sc.obstacles)),
+                max_obstacles=self.slots,
             ),
             self.params,
             self.fins,
         )
-        cam, son = sc.sensors.camera, sc.sensors.sonar
-        self.camera = IdealPoseCamera(cam.noise_std, component_rng(self.seed, "sensors/camera"))
-        self.sonar = IdealSonar(son.noise_std_m, son.range_m, component_rng(self.seed, "sensors/sonar"))
+        self.pose = PoseSensing(sc, self.tw, self.eso, self.seed)
+        self.obstacles = ObstacleSensing(sc, self.tw, self.tracker, self.seed)
 
     def run(self, progress: Callable[[float, float], None] | None = None) -> RunResult:
         """Run to the goal or the scenario's duration; ``progress(t, duration)`` is called each
         simulated second."""
+        try:
+            return self._run(progress)
+        finally:
+            self.pose.close()
+
+    def _nmpc_obstacles(self, xy: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The tracks the NMPC sees (the nearest ``slots`` to the vehicle's estimate): horizon
+        positions (m, Np, 2), current positions (m, 2) and r_th (m,)."""
+        c = self.sc.controller
+        ids = sorted(self.tracker.tracks)
+        if not ids:
+            return np.zeros((0, c.np, 2)), np.zeros((0, 2)), np.zeros(0)
+        pred, now, r_th = self.tracker.horizon(c.np, ts, c.use_prior)
+        if not c.use_prior:
+            now = np.array([self.obstacles.held[i] for i in ids])
+            pred = np.repeat(now[:, None, :], c.np, axis=1)
+        if len(ids) > self.slots:
+            keep = np.argsort(np.hypot(now[:, 0] - xy[0], now[:, 1] - xy[1]))[: self.slots]
+            pred, now, r_th = pred[keep], now[keep], r_th[keep]
+        return pred, now, r_th
+
+    def _track_of(self, obstacle_xy: np.ndarray) -> int | None:
+        """The track nearest a true obstacle (within the gate), for the time series only."""
+        best, best_d = None, self.sc.sensors.sonar.gate_m
+        for oid, tr in self.tracker.tracks.items():
+            d = float(np.hypot(*(tr.position - obstacle_xy)))
+            if d <= best_d:
+                best, best_d = oid, d
+        return best
+
+    def _run(self, progress: Callable[[float, float], None] | None) -> RunResult:
         sc, tw, c = self.sc, self.tw, self.sc.controller
         dt = sc.physics.timestep_s
         n_ctrl = max(1, round(c.ts_s / dt))
-        n_cam = max(1, round(1.0 / (sc.sensors.camera.rate_hz * dt)))
-        n_sonar = max(1, round(sc.sensors.sonar.scan_period_s / dt))
+        n_cam = max(1, round(1.0 / (sc.sensors.camera.frame_rate_hz * dt)))
+        n_metric = max(1, round(METRICS_PERIOD_S / dt))
         n_total = round(sc.scenario.duration_s / dt)
         ts = n_ctrl * dt
         n_obs = len(sc.obstacles)
         monitor = SafetyMonitor(sc.vehicle.radius_m, tuple(o.safety_radius_m for o in sc.obstacles))
         u_ref = sc.path.desired_speed_mps
+        pose = self.pose
 
-        meas = self.camera.measure(*tw.truth()[:3])
-        self.eso.reset(*meas)
         self.nmpc.reset()
         tau = np.zeros(2)  # the commanded [f_u, f_r], held between control cycles
         freqs = (0.0, 0.0)
-        last_ctrl_pose = meas.copy()
+        last_ctrl_pose = np.zeros(3)
         s_est = s_true = s_ref = 0.0
-        held: dict[int, np.ndarray] = {}  # last sonar-updated estimate (the "without priori" obstacle)
         rows: list[list[float]] = []
         solve_ms: list[float] = []
         failures = 0
+        waiting = 0  # control cycles without a pose yet (the fins stay off)
         cross: list[float] = []
         travelled = 0.0
         prev_xy = tuple(tw.truth()[:2])
@@ -159,51 +199,48 @@ class ClosedLoop:
 
         for k in range(n_total + 1):
             truth = tw.truth()
-            if k % n_cam == 0 and k > 0:
-                meas = self.camera.measure(*truth[:3])
-                self.eso.update(*meas, tau[0], tau[1], n_cam * dt)
-                last_clear = (
-                    monitor.sample(truth[0], truth[1], tw.obstacle_states()[:, :2]) if n_obs else last_clear
-                )
             t = tw.time
-            if n_obs and k % n_sonar == 0 and k > 0:
-                detections = self.sonar.scan((truth[0], truth[1]), tw.obstacle_states()[:, :2])
-                if detections:
-                    self.tracker.update(detections, t)
-                    for i in detections:
-                        held[i] = self.tracker.tracks[i].position.copy()
+            if k % n_cam == 0:
+                pose.capture(t, truth)
+            pose.deliver(t, tau)
+            if n_obs and k % n_metric == 0 and k > 0:
+                last_clear = monitor.sample(truth[0], truth[1], tw.obstacle_states()[:, :2])
+            self.obstacles.step(k, t, pose)
             if k % n_ctrl == 0:
                 # --- the controller's view: measurements and estimates only
-                x_m, y_m, psi_m = meas
-                if c.use_eso:
-                    vel = self.eso.velocity
-                    d_hat = self.eso.disturbance_force
+                if not pose.initialised:
+                    waiting += 1
+                    res = None
+                    vel = d_hat = np.full(3, np.nan)
+                    meas = np.full(3, np.nan)
                 else:
-                    dp = (meas - last_ctrl_pose) / ts if k > 0 else np.zeros(3)
-                    cps, sps = math.cos(psi_m), math.sin(psi_m)
-                    vel = np.array([cps * dp[0] + sps * dp[1], -sps * dp[0] + cps * dp[1], dp[2]])
-                    d_hat = np.zeros(3)
-                last_ctrl_pose = meas.copy()
-                x0 = np.array([x_m, y_m, psi_m, *vel])
-                s_est, _ = self.path.closest(x_m, y_m, s_hint=s_est)
-                s_ref = progress_target(s_est, s_ref, u_ref * ts, c.reference_lead_m)
-                ref3 = self.path.reference(s_ref, c.np + 1, u_ref * ts, psi_near=psi_m)
-                xref = horizon_reference(ref3, u_ref, ts, self.params, d_hat[1])
-                self.tracker.predict(t)
-                ids = sorted(self.tracker.tracks)
-                if ids:
-                    pred, now, r_th = self.tracker.horizon(c.np, ts, c.use_prior)
-                    if not c.use_prior:
-                        now = np.array([held[i] for i in ids])
-                        pred = np.repeat(now[:, None, :], c.np, axis=1)
-                else:
-                    pred, now, r_th = np.zeros((0, c.np, 2)), np.zeros((0, 2)), np.zeros(0)
-                res = self.nmpc.solve(x0, d_hat, tau, xref, now, pred, r_th, c.use_prior)
-                solve_ms.append(res.solve_time_s * 1000.0)
-                failures += not res.success
-                freqs = self.fins.to_frequencies(*res.u)
-                tw.set_fin_frequencies(*freqs)
-                tau = np.array(self.fins.to_wrench(*freqs))
+                    meas = pose.last_pose
+                    if c.use_eso:
+                        est, vel = pose.state_now(t)
+                        x_m, y_m, psi_m = est
+                        d_hat = self.eso.disturbance_force
+                    else:
+                        x_m, y_m, psi_m = meas
+                        dp = meas - last_ctrl_pose if rows else np.zeros(3)
+                        dp[2] = (dp[2] + math.pi) % (2.0 * math.pi) - math.pi  # across +-pi
+                        dp /= ts
+                        cps, sps = math.cos(psi_m), math.sin(psi_m)
+                        vel = np.array([cps * dp[0] + sps * dp[1], -sps * dp[0] + cps * dp[1], dp[2]])
+                        d_hat = np.zeros(3)
+                    last_ctrl_pose = meas.copy()
+                    x0 = np.array([x_m, y_m, psi_m, *vel])
+                    s_est, _ = self.path.closest(x_m, y_m, s_hint=s_est)
+                    s_ref = progress_target(s_est, s_ref, u_ref * ts, c.reference_lead_m)
+                    ref3 = self.path.reference(s_ref, c.np + 1, u_ref * ts, psi_near=psi_m)
+                    xref = horizon_reference(ref3, u_ref, ts, self.params, d_hat[1])
+                    self.tracker.predict(t)
+                    pred, now, r_th = self._nmpc_obstacles(np.array([x_m, y_m]), ts)
+                    res = self.nmpc.solve(x0, d_hat, tau, xref, now, pred, r_th, c.use_prior)
+                    solve_ms.append(res.solve_time_s * 1000.0)
+                    failures += not res.success
+                    freqs = self.fins.to_frequencies(*res.u)
+                    tw.set_fin_frequencies(*freqs)
+                    tau = np.array(self.fins.to_wrench(*freqs))
 
                 # --- the truth, for the metrics
                 s_true, e_true = self.path.closest(truth[0], truth[1], s_hint=s_true)
@@ -212,12 +249,15 @@ class ClosedLoop:
                 prev_xy = (truth[0], truth[1])
                 xr, yr, pr = self.path.point(s_true)
                 obs_true = tw.obstacle_states()
+                ms = res.solve_time_s * 1000.0 if res is not None else math.nan
+                ok = float(res.success) if res is not None else math.nan
                 row = [
                     t, *truth, *meas, *vel, *tw.disturbance_now(), *d_hat,
-                    xr, yr, pr, s_true, e_true, *tau, *freqs, res.solve_time_s * 1000.0, float(res.success),
+                    xr, yr, pr, s_true, e_true, *tau, *freqs, ms, ok,
                 ]  # fmt: skip
                 for i in range(n_obs):
-                    tr = self.tracker.tracks.get(i)
+                    oid = self._track_of(obs_true[i, :2])
+                    tr = self.tracker.tracks.get(oid) if oid is not None else None
                     est = [*tr.position, *tr.velocity, tr.r_th] if tr is not None else [math.nan] * 5
                     row += [*obs_true[i], *est, last_clear[i]]
                 rows.append(row)
@@ -248,6 +288,11 @@ class ClosedLoop:
             "realtime_factor": float(sim / wall) if wall > 0 else None,
             "seed": int(self.seed),
             "scenario": sc.scenario.name,
+            "sensors": {
+                "camera": self.pose.figures(),
+                "sonar": self.obstacles.figures(),
+                "control_cycles_without_pose": int(waiting),
+            },
         }
         return RunResult(summary, timeseries_columns(n_obs), np.array(rows, dtype=float))
 

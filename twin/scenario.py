@@ -21,7 +21,10 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from sensors.sonar import SonarParams
 
 __all__ = [
     "CurrentConfig",
@@ -216,6 +219,9 @@ class ControllerConfig:
     k: float = _f(10.0, "logistic sharpness of the collision cost (1/m)", gt=0.0)
     r_th_m: float = _f(1.0, "base safety radius r_th (m)", gt=0.0)
     r_th_growth: float = _f(10.0, "r_th,i = r_th + growth * delta_i (paper: 10)", ge=0.0)
+    r_th_max_m: float = _f(
+        math.inf, "upper bound of r_th,i (m); inf = the paper's unbounded growth", gt=0.0, allow_inf=True
+    )
     reference_lead_m: float = _f(
         0.0,
         "how far the horizon reference may run ahead of the closest path point (m); 0 = the paper's "
@@ -230,8 +236,14 @@ class ControllerConfig:
         (1.2, 0.8, 0.8), "ESO bandwidths [yaw, surge, sway] (rad/s) for eso_gains = bandwidth", gt=0.0
     )
     eso_lambda: float = _f(1.0, "tanh slope lambda of the ESOs", gt=0.0)
-    kf_accel_std: float = _f(0.02, "KF white-acceleration process noise (m/s^2)", gt=0.0)
+    kf_accel_std: float = _f(0.04, "KF white-acceleration process noise (m/s^2)", gt=0.0)
     kf_meas_std_m: float = _f(0.05, "KF position measurement noise (m)", gt=0.0)
+    kf_maneuver_nis: float | None = _f(
+        None,
+        "restart a track from its last two measurements when a measurement's normalised innovation "
+        "squared exceeds this (13.8 = chi-square 99.9 %, 2 dof); unset = off",
+        gt=0.0,
+    )
     m11: float | None = _f(None, "model surge inertia (kg); unset = the plant's", gt=0.0)
     m22: float | None = _f(None, "model sway inertia (kg); unset = the plant's", gt=0.0)
     m33: float | None = _f(None, "model yaw inertia (kg m^2); unset = the plant's", gt=0.0)
@@ -244,23 +256,117 @@ class ControllerConfig:
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """``[sensors.camera]``: the overhead pose camera."""
+    """``[sensors.camera]``: the overhead pose camera. ``ideal`` reports the true pose plus
+    Gaussian noise; ``rendered`` renders the pool's overhead camera offscreen and measures the
+    pose from the vehicle's ArUco marker in the image (sensors/camera.py)."""
 
-    mode: str = _f("ideal", "ideal: truth + Gaussian noise at the frame rate", choices=("ideal",))
-    rate_hz: float = _f(50.0, "frame rate (Hz)", gt=0.0, le=500.0)
-    noise_std: tuple[float, float, float] = _f(
-        (0.002, 0.002, 0.0035), "pose noise std [x m, y m, psi rad]", ge=0.0
+    mode: str = _f(
+        "ideal",
+        "ideal: truth + Gaussian noise; rendered: MuJoCo frames + ArUco",
+        choices=("ideal", "rendered"),
     )
+    rate_hz: float | None = _f(None, "frame rate (Hz); unset: 50 ideal, 10 rendered", gt=0.0, le=500.0)
+    latency_s: float | None = _f(
+        None, "capture to delivery (s); unset: 0 ideal, 0.05 rendered", ge=0.0, le=1.0
+    )
+    noise_std: tuple[float, float, float] = _f(
+        (0.002, 0.002, 0.0035), "ideal: pose noise std [x m, y m, psi rad]", ge=0.0
+    )
+    width: int = _f(1280, "rendered: image width (px), at most the model's offscreen 1280", ge=64, le=1280)
+    height: int = _f(960, "rendered: image height (px), at most the model's offscreen 960", ge=48, le=960)
+    image_noise_std: float = _f(2.0, "rendered: Gaussian pixel noise (8-bit grey levels)", ge=0.0, le=60.0)
+    blur_sigma_px: float = _f(0.0, "rendered: Gaussian optical blur sigma (px); 0 = sharp", ge=0.0, le=10.0)
+    roi_px: int = _f(128, "rendered: least side of the tracking window (px); 0 = always the full frame", ge=0)
+
+    @property
+    def frame_rate_hz(self) -> float:
+        """The frame rate in effect (Hz)."""
+        return self.rate_hz if self.rate_hz is not None else (50.0 if self.mode == "ideal" else 10.0)
+
+    @property
+    def delay_s(self) -> float:
+        """The latency in effect (s)."""
+        return self.latency_s if self.latency_s is not None else (0.0 if self.mode == "ideal" else 0.05)
 
 
 @dataclass(frozen=True)
 class SonarConfig:
-    """``[sensors.sonar]``: the obstacle sonar."""
+    """``[sensors.sonar]``: the obstacle sonar. ``ideal`` reports every obstacle within range
+    (true position + noise) once per scan period; ``scanning`` is a mechanically scanning imaging
+    sonar (Ping360 / Micron-like, sensors/sonar.py) whose scan period follows from range, step and
+    sector; set either ``step_deg`` or ``scan_period_s`` (the step is then derived)."""
 
-    mode: str = _f("ideal", "ideal: true obstacle positions + noise, once per scan", choices=("ideal",))
-    scan_period_s: float = _f(2.0, "time between obstacle deliveries (s)", gt=0.0)
-    noise_std_m: float = _f(0.05, "position noise std per axis (m)", ge=0.0)
-    range_m: float = _f(8.0, "obstacles farther than this are not reported (m)", gt=0.0)
+    mode: str = _f(
+        "ideal", "ideal: truth + noise per scan; scanning: ray-cast pings", choices=("ideal", "scanning")
+    )
+    scan_period_s: float | None = _f(
+        None, "time per scan (s); unset: 2 ideal, derived from the step when scanning", gt=0.0
+    )
+    range_m: float | None = _f(None, "maximum range (m); unset: 8 ideal, 4 scanning", gt=0.0, le=50.0)
+    noise_std_m: float = _f(0.05, "ideal: position noise std per axis (m)", ge=0.0)
+    step_deg: float | None = _f(
+        None, "scanning: head step per ping (deg); unset: 3.6 (4 grad)", ge=0.1, le=10.0
+    )
+    sector_deg: float = _f(
+        360.0, "scanning: sector centred on the bow (deg); 360 = full turns", gt=0.0, le=360.0
+    )
+    beam_h_deg: float = _f(2.0, "scanning: horizontal beam width (deg)", gt=0.0, le=30.0)
+    beam_v_deg: float = _f(25.0, "scanning: vertical beam width (deg)", gt=0.0, le=90.0)
+    rays_h: int = _f(3, "scanning: rays across the beam horizontally", ge=1, le=50)
+    rays_v: int = _f(7, "scanning: rays across the beam vertically", ge=1, le=50)
+    sound_speed_mps: float = _f(1500.0, "scanning: speed of sound (m/s)", gt=0.0)
+    ping_overhead_s: float = _f(
+        0.0223, "scanning: per-ping overhead (s); Ping360: 10 s per turn at 1 grad, 2 m", ge=0.0
+    )
+    bin_m: float = _f(0.025, "scanning: range bin (m)", gt=0.0)
+    range_noise_std_m: float = _f(0.01, "scanning: additive range noise std (m)", ge=0.0)
+    range_noise_frac: float = _f(0.005, "scanning: multiplicative range noise std (fraction)", ge=0.0)
+    wall_margin_m: float = _f(0.35, "scanning: echoes this close to the pool's walls are walls (m)", ge=0.0)
+    cluster_eps_m: float = _f(0.3, "scanning: echoes closer than this form one object (m)", gt=0.0)
+    min_returns: int = _f(2, "scanning: echoes an object needs to be reported", ge=1)
+    gate_m: float = _f(
+        1.0, "scanning: a detection farther than this from every track starts a new one (m)", gt=0.0
+    )
+    track_timeout_scans: float = _f(
+        3.0, "scanning: a track not seen for this many scan periods is dropped", gt=0.0
+    )
+
+    @property
+    def ideal_period_s(self) -> float:
+        """The ideal sonar's delivery period (s)."""
+        return self.scan_period_s if self.scan_period_s is not None else 2.0
+
+    @property
+    def max_range_m(self) -> float:
+        """The range in effect (m)."""
+        return self.range_m if self.range_m is not None else (8.0 if self.mode == "ideal" else 4.0)
+
+    def device(self) -> SonarParams:
+        """The scanning sonar's device parameters: the step as set, or derived from
+        ``scan_period_s``, or 3.6 deg.
+
+        Raises:
+            ValueError: the settings give no whole number of steps per sector, or the wanted
+                scan period needs a step the head cannot make.
+        """
+        from sensors.sonar import SonarParams  # the device model lives with the sensor
+
+        kw = dict(
+            range_m=self.max_range_m,
+            sector_deg=self.sector_deg,
+            beam_h_deg=self.beam_h_deg,
+            beam_v_deg=self.beam_v_deg,
+            rays_h=self.rays_h,
+            rays_v=self.rays_v,
+            sound_speed_mps=self.sound_speed_mps,
+            ping_overhead_s=self.ping_overhead_s,
+            bin_m=self.bin_m,
+            range_noise_std_m=self.range_noise_std_m,
+            range_noise_frac=self.range_noise_frac,
+        )
+        if self.scan_period_s is not None:
+            return SonarParams.with_scan_period(self.scan_period_s, **kw)
+        return SonarParams(step_deg=self.step_deg if self.step_deg is not None else 3.6, **kw)
 
 
 @dataclass(frozen=True)
@@ -482,8 +588,28 @@ def _inside_pool(pool: PoolConfig, xy: tuple[float, float], margin: float) -> bo
     return all(abs(xy[i] - pool.center_m[i]) <= pool.size_m[i] / 2 - margin for i in range(2))
 
 
+def _check_sensors(sc: Scenario) -> None:
+    son = sc.sensors.sonar
+    if son.mode != "scanning":
+        return
+    if son.scan_period_s is not None and son.step_deg is not None:
+        raise _fail(
+            sc.source,
+            "sensors.sonar.step_deg",
+            son.step_deg,
+            "set either step_deg or scan_period_s (the step is then derived), not both",
+        )
+    try:
+        son.device()
+    except ValueError as exc:
+        key = "scan_period_s" if son.scan_period_s is not None else "step_deg"
+        value = son.scan_period_s if son.scan_period_s is not None else son.step_deg or 3.6
+        raise _fail(sc.source, f"sensors.sonar.{key}", value, str(exc).split(": ", 1)[-1]) from None
+
+
 def _check_consistency(sc: Scenario) -> None:
     """Checks that involve more than one key."""
+    _check_sensors(sc)
     src, pool = sc.source, sc.pool
     start = sc.vehicle.initial_state[:2]
     if not _inside_pool(pool, start, sc.vehicle.radius_m):

@@ -27,7 +27,8 @@ WALL_THICKNESS_M = 0.2
 # Overhead camera: image aspect (width/height) it is framed for, and the margin around the pool.
 CAMERA_ASPECT = 4.0 / 3.0
 CAMERA_MARGIN = 1.05
-# Geom groups: 0 pool collision, 1 pool visual, 2 vehicle visual, 3 vehicle collision, 4 sites.
+# Geom groups: 0 pool collision and obstacles, 1 pool floor, 2 vehicle visual, 3 vehicle collision,
+# 4 sites, 5 water surface (a visual effect only: the sonar's rays and the camera skip it).
 OBSTACLE_GROUP = 0
 INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER, "rk4": mujoco.mjtIntegrator.mjINT_RK4}
 # Obstacle bodies and geoms are named OBSTACLE_PREFIX + the scenario's name, so that no
@@ -78,7 +79,7 @@ def _resize_pool(spec: mujoco.MjSpec, sc: Scenario) -> None:
     (lx, ly), (cx, cy), depth = sc.pool.size_m, sc.pool.center_m, sc.pool.depth_m
     t = WALL_THICKNESS_M
     floor = spec.geom("floor")
-    floor.pos = [cx, cy, 0.0]
+    floor.pos = [cx, cy, -0.05]  # a 0.1 m box with its top face at z = 0
     floor.size = [lx / 2, ly / 2, 0.05]
     surface = spec.geom("water_surface")
     surface.pos = [cx, cy, depth]

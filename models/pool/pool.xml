@@ -38,13 +38,16 @@
   <worldbody>
     <light name="sun" pos="3.5 3.8 6" dir="0 0 -1" directional="true" diffuse="0.7 0.7 0.7"/>
     <light name="fill" pos="3.5 3.8 4" dir="0 0 -1" diffuse="0.3 0.3 0.3" castshadow="false"/>
-    <geom name="floor" class="pool_visual" type="plane" pos="3.5 3.8 0" size="7 5 0.05" material="tiles"/>
+    <!-- The floor is a thin box, not a plane: MuJoCo draws a plane as a grid of small quads, which
+         made it 40 % of an overhead-camera frame on the CPU renderer (a box: 12 triangles). Its
+         top face is z = 0. -->
+    <geom name="floor" class="pool_visual" type="box" pos="3.5 3.8 -0.05" size="7 5 0.05" material="tiles"/>
     <!-- Walls: 0.2 m thick boxes, inner faces on the pool boundary; height = depth + 0.2 m. -->
     <geom name="wall_east" class="pool" type="box" pos="10.6 3.8 1.1" size="0.1 5.2 1.1" material="wall"/>
     <geom name="wall_west" class="pool" type="box" pos="-3.6 3.8 1.1" size="0.1 5.2 1.1" material="wall"/>
     <geom name="wall_north" class="pool" type="box" pos="3.5 8.9 1.1" size="7.2 0.1 1.1" material="wall"/>
     <geom name="wall_south" class="pool" type="box" pos="3.5 -1.3 1.1" size="7.2 0.1 1.1" material="wall"/>
-    <geom name="water_surface" class="pool_visual" type="box" pos="3.5 3.8 2" size="7 5 0.001" material="water"/>
+    <geom name="water_surface" class="pool_visual" group="5" type="box" pos="3.5 3.8 2" size="7 5 0.001" material="water"/>
     <!-- Overhead camera: above the pool centre, looking straight down (MuJoCo cameras look
          along their -z), image right = world +x, image up = world +y. -->
     <camera name="overhead" pos="3.5 3.8 12" xyaxes="1 0 0 0 1 0" fovy="50"/>

@@ -37,7 +37,8 @@
     <material name="fin" rgba="0.15 0.35 0.75 0.85"/>
     <material name="dark" rgba="0.15 0.15 0.17 1"/>
     <material name="metal" rgba="0.65 0.67 0.7 1"/>
-    <material name="marker" rgba="1 1 1 1"/>
+    <material name="marker" rgba="1 1 1 1" specular="0" shininess="0"/>
+    <material name="marker_black" rgba="0.02 0.02 0.02 1" specular="0" shininess="0"/>
   </asset>
 
   <worldbody>
@@ -84,10 +85,27 @@
       <site name="flipper_right" pos="-0.52 -0.12 0"/>
 
       <!-- Head sensors: the scanning sonar on top of the head, and the marker the overhead
-           camera sees, flat on top of the hull. -->
+           camera sees, flat on top of the hull: ArUco DICT_4X4_50 id 0, 0.4 m black square
+           (6 x 6 cells of 66.7 mm, border included) on a 0.48 m white plate (one quiet-zone
+           cell around it). Row 0 of the marker image lies toward the bow (+x), column 0 to
+           port (+y), so seen from above it reads upright when the bow points up the image.
+           The cells' top face is the marker plane, z = 0.302 m = the marker site.
+           tests/test_camera.py checks these cells against OpenCV's dictionary. -->
       <geom name="sonar_geom" class="visual" type="cylinder" pos="0.36 0 0.25" size="0.045 0.04" material="dark"/>
       <site name="sonar" pos="0.36 0 0.29"/>
-      <geom name="marker_geom" class="visual" type="box" pos="0 0 0.301" size="0.15 0.15 0.001" material="marker"/>
+      <geom name="marker_geom" class="visual" type="box" pos="0 0 0.3005" size="0.24 0.24 0.0005" material="marker"/>
+      <geom name="marker_cell_0" class="visual" type="box" pos="0.16667 0.00000 0.3015" size="0.03333 0.20000 0.0005" material="marker_black"/>
+      <geom name="marker_cell_1" class="visual" type="box" pos="0.10000 0.16667 0.3015" size="0.03333 0.03333 0.0005" material="marker_black"/>
+      <geom name="marker_cell_2" class="visual" type="box" pos="0.10000 0.03333 0.3015" size="0.03333 0.03333 0.0005" material="marker_black"/>
+      <geom name="marker_cell_3" class="visual" type="box" pos="0.10000 -0.16667 0.3015" size="0.03333 0.03333 0.0005" material="marker_black"/>
+      <geom name="marker_cell_4" class="visual" type="box" pos="0.03333 0.13333 0.3015" size="0.03333 0.06667 0.0005" material="marker_black"/>
+      <geom name="marker_cell_5" class="visual" type="box" pos="0.03333 -0.03333 0.3015" size="0.03333 0.03333 0.0005" material="marker_black"/>
+      <geom name="marker_cell_6" class="visual" type="box" pos="0.03333 -0.16667 0.3015" size="0.03333 0.03333 0.0005" material="marker_black"/>
+      <geom name="marker_cell_7" class="visual" type="box" pos="-0.03333 0.10000 0.3015" size="0.03333 0.10000 0.0005" material="marker_black"/>
+      <geom name="marker_cell_8" class="visual" type="box" pos="-0.03333 -0.16667 0.3015" size="0.03333 0.03333 0.0005" material="marker_black"/>
+      <geom name="marker_cell_9" class="visual" type="box" pos="-0.10000 0.10000 0.3015" size="0.03333 0.10000 0.0005" material="marker_black"/>
+      <geom name="marker_cell_10" class="visual" type="box" pos="-0.10000 -0.13333 0.3015" size="0.03333 0.06667 0.0005" material="marker_black"/>
+      <geom name="marker_cell_11" class="visual" type="box" pos="-0.16667 0.00000 0.3015" size="0.03333 0.20000 0.0005" material="marker_black"/>
       <site name="marker" pos="0 0 0.302"/>
 
       <!-- Manipulator, 2.5 kg (Table 1), on the head below the sonar. Joint zero is the stowed

@@ -1,0 +1,176 @@
+"""The rendered overhead camera (sensors/camera.py): real MuJoCo frames, real OpenCV detection.
+
+Pose accuracy is checked against the truth the frames were rendered from; the ROI against the
+full frame it claims to be a window of; the marker's geoms against OpenCV's own dictionary.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from sensors.camera import (
+    MARKER_CELLS,
+    MARKER_SIZE_M,
+    CameraParams,
+    OverheadCamera,
+    marker_pattern,
+)
+from twin.scenario import load_scenario
+from twin.sim import Twin
+
+
+def _twin(name: str, overrides: dict | None = None) -> Twin:
+    tw = Twin(load_scenario(ROOT / "scenarios" / f"{name}.toml", overrides))
+    tw.reset(0)
+    return tw
+
+
+def _place(tw: Twin, x: float, y: float, psi: float) -> None:
+    m, d = tw.model, tw.data
+    for joint, value in zip(("x", "y", "yaw"), (x, y, psi), strict=True):
+        d.qpos[m.joint(f"ubvms/{joint}").qposadr[0]] = value
+    mujoco.mj_forward(m, d)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def test_marker_geoms_are_the_dictionary_marker() -> None:
+    """Rasterise the black cell geoms of the vehicle model and compare with cv2.aruco's marker."""
+    tw = _twin("paper_curve_1obs")
+    m = tw.model
+    cell = MARKER_SIZE_M / MARKER_CELLS
+    grid = np.zeros((MARKER_CELLS, MARKER_CELLS), bool)
+    n = 0
+    for g in range(m.ngeom):
+        name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
+        if not name.startswith("ubvms/marker_cell_"):
+            continue
+        n += 1
+        (x, y, _), (hx, hy, _) = m.geom_pos[g], m.geom_size[g]
+        for i in range(MARKER_CELLS):
+            for j in range(MARKER_CELLS):
+                cx, cy = (2.5 - i) * cell, (2.5 - j) * cell  # row 0 at the bow, column 0 to port
+                if abs(cx - x) < hx and abs(cy - y) < hy:
+                    assert not grid[i, j], "overlapping cells"
+                    grid[i, j] = True
+    assert n > 0
+    np.testing.assert_array_equal(grid, marker_pattern())
+
+
+@pytest.mark.parametrize(
+    ("scenario", "overrides"),
+    [
+        ("paper_curve_1obs", None),
+        # The pool experiment's cylinder reaches the surface and would hide the marker: move it away.
+        ("pool_line", {"obstacles.0.position_m": "[-1.5, -1.5]"}),
+    ],
+)
+def test_pose_error_over_random_poses(scenario: str, overrides: dict | None) -> None:
+    """The issue's bar: RMS below 1 cm and 1 degree over at least 50 random poses at the default
+    resolution (measured: 0.3 mm / 0.17 deg in the 14 x 13 m pool)."""
+    tw = _twin(scenario, overrides)
+    sc = tw.scenario
+    cam = OverheadCamera(tw.model, tw.data, CameraParams(), np.random.default_rng(1))
+    rng = np.random.default_rng(7)
+    (cx, cy), (lx, ly) = sc.pool.center_m, sc.pool.size_m
+    errors = []
+    try:
+        for _ in range(60):
+            x = rng.uniform(cx - lx / 2 + 0.7, cx + lx / 2 - 0.7)
+            y = rng.uniform(cy - ly / 2 + 0.7, cy + ly / 2 - 0.7)
+            psi = rng.uniform(-math.pi, math.pi)
+            _place(tw, x, y, psi)
+            pose = cam.measure_now()
+            assert pose is not None, f"marker not found at ({x:.2f}, {y:.2f}, {psi:.2f})"
+            errors.append([pose[0] - x, pose[1] - y, _wrap(pose[2] - psi)])
+    finally:
+        cam.close()
+    e = np.array(errors)
+    rms_pos = math.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2))
+    rms_psi = math.degrees(math.sqrt(np.mean(e[:, 2] ** 2)))
+    assert rms_pos < 0.01, f"position RMS {rms_pos * 1000:.2f} mm"
+    assert rms_psi < 1.0, f"heading RMS {rms_psi:.3f} deg"
+    assert cam.detections == 60 and cam.misses == 0
+
+
+def test_roi_frame_is_a_window_of_the_full_frame() -> None:
+    """The off-axis ROI frustum renders exactly the pixels of the full frame it stands for."""
+    tw = _twin("paper_curve_1obs")
+    _place(tw, 2.0, 1.0, 0.7)
+    cam = OverheadCamera(tw.model, tw.data, CameraParams(image_noise_std=0.0), np.random.default_rng(0))
+    try:
+        full = cam.render_full()
+        window = (517, 611, 160, 160)
+        roi = mujoco.Renderer(tw.model, 160, 160)
+        part = cam._render(roi, window)
+        roi.close()
+    finally:
+        cam.close()
+    c0, r0, w, h = window
+    diff = np.abs(part.astype(int) - full[r0 : r0 + h, c0 : c0 + w].astype(int))
+    assert diff.max() <= 3 and diff.mean() < 0.01
+    assert full.std() > 5.0  # a real image, not a blank
+
+
+def test_tracking_uses_the_roi_and_recovers_from_a_jump() -> None:
+    tw = _twin("paper_curve_1obs")
+    cam = OverheadCamera(tw.model, tw.data, CameraParams(), np.random.default_rng(0))
+    try:
+        for k in range(5):  # moving slowly: the window follows
+            _place(tw, 1.0 + 0.03 * k, 2.0, 0.3)
+            assert cam.measure_now() is not None
+        assert cam.full_frames == 1  # only the first frame needed the whole image
+        _place(tw, 6.0, 7.0, -2.0)  # far outside the window: falls back to the full frame
+        pose = cam.measure_now()
+        assert pose is not None and abs(pose[0] - 6.0) < 0.01
+        assert cam.full_frames == 2
+    finally:
+        cam.close()
+
+
+def test_a_frame_without_the_marker_is_a_miss() -> None:
+    """Heavy blur wipes out the 5 px cells: no pose, counted as a miss, and delivered as one."""
+    tw = _twin("paper_curve_1obs")
+    _place(tw, 2.0, 1.0, 0.0)
+    cam = OverheadCamera(tw.model, tw.data, CameraParams(blur_sigma_px=6.0), np.random.default_rng(0))
+    try:
+        cam.capture(1.0)
+        assert cam.deliver(1.0 + cam.params.latency_s / 2) == []  # not yet: latency
+        (m,) = cam.deliver(1.0 + cam.params.latency_s)
+    finally:
+        cam.close()
+    assert m.pose is None and m.t_capture == 1.0
+    assert cam.misses == 1 and cam.detections == 0 and cam.frames == 1
+
+
+def test_noise_and_blur_degrade_but_stay_within_a_centimetre() -> None:
+    """Sensor noise of 8 grey levels and 1 px blur: still found, still sub-centimetre."""
+    tw = _twin("paper_curve_1obs")
+    params = CameraParams(image_noise_std=8.0, blur_sigma_px=1.0, roi_px=0)
+    cam = OverheadCamera(tw.model, tw.data, params, np.random.default_rng(3))
+    rng = np.random.default_rng(11)
+    errs = []
+    try:
+        for _ in range(20):
+            x, y, psi = rng.uniform(0.0, 7.0), rng.uniform(0.0, 9.0), rng.uniform(-math.pi, math.pi)
+            _place(tw, x, y, psi)
+            pose = cam.measure_now()
+            if pose is not None:
+                errs.append(math.hypot(pose[0] - x, pose[1] - y))
+    finally:
+        cam.close()
+    assert len(errs) >= 18
+    assert math.sqrt(np.mean(np.square(errs))) < 0.01
+
+
+def test_resolution_beyond_the_offscreen_buffer_is_refused() -> None:
+    tw = _twin("paper_curve_1obs")
+    with pytest.raises(ValueError, match="offscreen buffer"):
+        OverheadCamera(tw.model, tw.data, CameraParams(width=2000), np.random.default_rng(0))
