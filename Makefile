@@ -34,6 +34,7 @@ bench: $(VENV)/.installed
 	$(BIN)/python bench/bench_physics.py
 	$(BIN)/python bench/bench_physics.py --integrator rk4
 	$(BIN)/python bench/bench_sensors.py
+	$(BIN)/python bench/bench_recording.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache build *.egg-info

@@ -1,10 +1,11 @@
 """The ``twin`` command.
 
-    twin run SCENARIO.toml [--out DIR] [--seed N] [--set key=value ...]
+    twin run SCENARIO.toml [--out DIR] [--seed N] [--set key=value ...] [--no-record] [--connect [URL]]
     twin drive SCENARIO.toml [--seconds S] [--fins LEFT RIGHT] [--seed N] [--set key=value ...]
 
-``run`` runs the paper's closed loop headless and writes DIR/summary.json and
-DIR/timeseries.csv. ``drive`` is an open-loop drive: it holds the given fin
+``run`` runs the paper's closed loop headless and writes DIR/summary.json,
+DIR/timeseries.csv and DIR/recording.rrd (Rerun; ``--no-record`` skips it,
+``--connect`` streams it live to a viewer). ``drive`` is an open-loop drive: it holds the given fin
 frequencies and prints where the vehicle went. Exit codes: 0 after a completed
 run whatever its outcome, 2 bad input (one line), 1 internal error.
 """
@@ -63,6 +64,7 @@ def _write_atomic(path: Path, text: str) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     with os.fdopen(fd, "w", encoding="utf-8") as f:
         f.write(text)
+    os.chmod(tmp, 0o644)  # mkstemp makes it private; outputs are for sharing
     os.replace(tmp, path)
 
 
@@ -75,7 +77,30 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise ScenarioError(f"--out {out}: exists and is not a directory")
     loop = ClosedLoop(sc, seed=args.seed)
     progress = terminal_progress if sys.stderr.isatty() else None
-    result = loop.run(progress)
+    recorder, rrd_tmp = None, None
+    record = not args.no_record
+    if record or args.connect is not None:
+        from twin.recording import Recorder
+
+        if record:
+            out.mkdir(parents=True, exist_ok=True)
+            # Written under a temporary name and renamed when the run is done: an interrupted run
+            # leaves no half-written recording.rrd.
+            fd, name = tempfile.mkstemp(dir=out, prefix=".recording.rrd.")
+            os.close(fd)
+            rrd_tmp = Path(name)
+        recorder = Recorder(sc, path=rrd_tmp, connect=args.connect)
+    try:
+        result = loop.run(progress, recorder)
+        if recorder is not None:
+            recorder.close()
+            if rrd_tmp is not None:
+                os.chmod(rrd_tmp, 0o644)
+                os.replace(rrd_tmp, out / "recording.rrd")
+                rrd_tmp = None
+    finally:
+        if rrd_tmp is not None:
+            rrd_tmp.unlink(missing_ok=True)
     if progress is not None:
         sys.stderr.write("\n")
     out.mkdir(parents=True, exist_ok=True)
@@ -110,6 +135,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=None, help="seed (default: the scenario's)")
     run.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key"
+    )
+    run.add_argument("--no-record", action="store_true", help="do not write DIR/recording.rrd")
+    run.add_argument(
+        "--connect",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="URL",
+        help="stream the recording live to a Rerun viewer (default: Rerun's own gRPC address)",
     )
     run.set_defaults(func=_cmd_run)
     drive = sub.add_parser("drive", help="open-loop drive at fixed fin frequencies")

@@ -15,6 +15,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,8 +27,11 @@ from controllers.nmpc import Nmpc, NmpcConfig
 from controllers.tracking import ObstacleTracker, TrackingConfig
 from twin.metrics import SafetyMonitor, stats
 from twin.scenario import Scenario
-from twin.sensing import ObstacleSensing, PoseSensing
+from twin.sensing import SONAR_SITE_OFFSET_M, ObstacleSensing, PoseSensing
 from twin.sim import Twin
+
+if TYPE_CHECKING:  # rerun is imported only when a run records
+    from twin.recording import Recorder
 
 # The reference runs this far past the path's end, so the vehicle is not pulled to a stop
 # on the goal (PAPER.md section 7).
@@ -134,11 +138,13 @@ class ClosedLoop:
         self.pose = PoseSensing(sc, self.tw, self.eso, self.seed)
         self.obstacles = ObstacleSensing(sc, self.tw, self.tracker, self.seed)
 
-    def run(self, progress: Callable[[float, float], None] | None = None) -> RunResult:
+    def run(
+        self, progress: Callable[[float, float], None] | None = None, recorder: Recorder | None = None
+    ) -> RunResult:
         """Run to the goal or the scenario's duration; ``progress(t, duration)`` is called each
-        simulated second."""
+        simulated second; a ``recorder`` (twin/recording.py) gets the scene, frames and plots."""
         try:
-            return self._run(progress)
+            return self._run(progress, recorder)
         finally:
             self.pose.close()
 
@@ -167,7 +173,7 @@ class ClosedLoop:
                 best, best_d = oid, d
         return best
 
-    def _run(self, progress: Callable[[float, float], None] | None) -> RunResult:
+    def _run(self, progress: Callable[[float, float], None] | None, recorder: Recorder | None) -> RunResult:
         sc, tw, c = self.sc, self.tw, self.sc.controller
         dt = sc.physics.timestep_s
         n_ctrl = max(1, round(c.ts_s / dt))
@@ -194,6 +200,16 @@ class ClosedLoop:
         prev_xy = tuple(tw.truth()[:2])
         reached = False
         last_clear = np.full(n_obs, np.nan)
+        columns = timeseries_columns(n_obs)
+        radii = tuple(o.radius_m for o in sc.obstacles)
+        if recorder is not None:
+            s_dense = np.linspace(0.0, self.path.length, max(2, int(self.path.length / 0.05)))
+            recorder.start(
+                tw.model, np.array([self.path.point(q)[:2] for q in s_dense]), tw.world.vehicle_depth_m
+            )
+            self.obstacles.on_ping = lambda ping, p: recorder.ping(
+                ping.angle_rad, ping.ranges_m, p, SONAR_SITE_OFFSET_M
+            )
         wall0 = time.perf_counter()
         next_progress = 1.0
 
@@ -206,6 +222,8 @@ class ClosedLoop:
             if n_obs and k % n_metric == 0 and k > 0:
                 last_clear = monitor.sample(truth[0], truth[1], tw.obstacle_states()[:, :2])
             self.obstacles.step(k, t, pose)
+            if recorder is not None and recorder.frame_due(t):
+                recorder.frame(t, tw.data)
             if k % n_ctrl == 0:
                 # --- the controller's view: measurements and estimates only
                 if not pose.initialised:
@@ -213,6 +231,7 @@ class ClosedLoop:
                     res = None
                     vel = d_hat = np.full(3, np.nan)
                     meas = np.full(3, np.nan)
+                    pred = np.zeros((0, c.np, 2))
                 else:
                     meas = pose.last_pose
                     if c.use_eso:
@@ -261,6 +280,9 @@ class ClosedLoop:
                     est = [*tr.position, *tr.velocity, tr.r_th] if tr is not None else [math.nan] * 5
                     row += [*obs_true[i], *est, last_clear[i]]
                 rows.append(row)
+                if recorder is not None:
+                    x_pred = res.x_pred if res is not None else None
+                    recorder.control(dict(zip(columns, row, strict=True)), tw.data.qpos, x_pred, pred, radii)
                 if self.path.reached_end(truth[0], truth[1], s_true, sc.path.goal_tolerance_m):
                     reached = True
                     break
@@ -294,7 +316,7 @@ class ClosedLoop:
                 "control_cycles_without_pose": int(waiting),
             },
         }
-        return RunResult(summary, timeseries_columns(n_obs), np.array(rows, dtype=float))
+        return RunResult(summary, columns, np.array(rows, dtype=float))
 
 
 def terminal_progress(t: float, duration: float) -> None:

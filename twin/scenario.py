@@ -378,6 +378,15 @@ class SensorsConfig:
 
 
 @dataclass(frozen=True)
+class RecordingConfig:
+    """``[recording]``: what ``twin run`` writes to its Rerun recording (twin/recording.py)."""
+
+    camera_rate_hz: float = _f(1.0, "overhead camera frames per simulated second; 0 = none", ge=0.0, le=50.0)
+    camera_width: int = _f(640, "width of the recorded frames (px), 4:3, at most 1280", ge=64, le=1280)
+    jpeg_quality: int = _f(80, "JPEG quality of the recorded frames (1-100)", ge=1, le=100)
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole scenario. ``source`` is the file it came from (for messages)."""
 
@@ -390,6 +399,7 @@ class Scenario:
     path: PathConfig = field(default_factory=PathConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     sensors: SensorsConfig = field(default_factory=SensorsConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
     obstacles: tuple[ObstacleConfig, ...] = ()
     source: str = "<memory>"
 
@@ -408,6 +418,7 @@ _SECTION_TYPES: dict[str, type] = {
     "path": PathConfig,
     "controller": ControllerConfig,
     "sensors": SensorsConfig,
+    "recording": RecordingConfig,
 }
 
 

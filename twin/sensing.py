@@ -12,6 +12,7 @@ for those figures (pose error, false tracks), never the estimates.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -19,7 +20,7 @@ from controllers.eso import ExtendedStateObserver
 from controllers.tracking import ObstacleTracker
 from sensors.camera import CameraParams, OverheadCamera
 from sensors.ideal import IdealPoseCamera, IdealSonar
-from sensors.sonar import ScanningSonar, SonarDetector
+from sensors.sonar import Ping, ScanningSonar, SonarDetector
 from twin.rng import component_rng
 from twin.scenario import Scenario
 from twin.sim import Twin
@@ -128,6 +129,8 @@ class ObstacleSensing:
         self.tw = tw
         self.tracker = tracker
         self.held: dict[int, np.ndarray] = {}
+        # Called with (ping, believed pose) for every ping placed in the world (the recording).
+        self.on_ping: Callable[[Ping, tuple[float, float, float]], None] | None = None
         self.false_tracks = 0
         self.detections = 0
         rng = component_rng(seed, "sensors/sonar")
@@ -168,7 +171,10 @@ class ObstacleSensing:
             if pose.initialised:
                 # The pose the vehicle believes at the ping's time: how a real system places echoes.
                 p, _ = pose.state_now(ping.t)
-                self.detector.add(ping, (float(p[0]), float(p[1]), float(p[2])))
+                believed = (float(p[0]), float(p[1]), float(p[2]))
+                self.detector.add(ping, believed)
+                if self.on_ping is not None:
+                    self.on_ping(ping, believed)
             if ping.end_of_scan:
                 self._finish_scan(t)
 

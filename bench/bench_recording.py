@@ -1,0 +1,53 @@
+"""What recording costs: a closed-loop run writing its Rerun recording next to the same run
+without one.
+
+    python bench/bench_recording.py [SCENARIO.toml] [--seconds 60] [--repeats 2]
+
+Both run in this process on the scenario's own sensors, for ``--seconds`` simulated seconds
+(the goal moved out of reach). Reported: real-time factors, their ratio (target: recording
+slows a run by at most 2x) and the recording's size (target: under 20 MB for 60 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+from twin import load_scenario
+from twin.loop import ClosedLoop
+from twin.recording import Recorder
+
+
+def _run(path: str, seconds: float, rrd: Path | None) -> float:
+    ov = {"scenario.duration_s": str(seconds), "path.goal_tolerance_m": "1e-9"}
+    sc = load_scenario(path, ov)
+    loop = ClosedLoop(sc, seed=0)
+    recorder = Recorder(sc, path=rrd) if rrd is not None else None
+    t0 = time.perf_counter()
+    res = loop.run(recorder=recorder)
+    if recorder is not None:
+        recorder.close()
+    return res.summary["sim_s"] / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("scenario", nargs="?", default="scenarios/paper_curve_1obs.toml")
+    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--repeats", type=int, default=2)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        rrd = Path(tmp) / "recording.rrd"
+        plain = max(_run(args.scenario, args.seconds, None) for _ in range(args.repeats))
+        recorded = max(_run(args.scenario, args.seconds, rrd) for _ in range(args.repeats))
+        size_mb = rrd.stat().st_size / 1e6
+    print(f"scenario {args.scenario}, {args.seconds:g} s simulated, best of {args.repeats}")
+    print(f"  --no-record: {plain:6.1f}x real time")
+    print(f"  recording:   {recorded:6.1f}x real time, {size_mb:.1f} MB")
+    print(f"  slow-down: {plain / recorded:.2f}x (target <= 2x); size target < 20 MB")
+
+
+if __name__ == "__main__":
+    main()

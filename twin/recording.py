@@ -1,0 +1,326 @@
+"""Rerun recordings of a run: the 3D scene, the camera, and the paper's plots on one timeline.
+
+One explicit ``rr.RecordingStream`` per run, written to ``DIR/recording.rrd`` and/or streamed to
+a viewer (``--connect``). Time is the ``sim_time`` timeline (a duration, s of simulated time).
+
+Entities (``ENTITIES`` lists them with what they hold):
+
+- ``world/pool/*``, ``world/path`` (static): floor, walls, the reference path;
+- ``world/vehicle`` (Transform3D per control cycle) with the static hull shape under it, and
+  ``world/arm`` (the manipulator's links, world frame);
+- ``world/obstacles/truth|estimate|r_th``: true obstacles (their physical radius), Kalman
+  estimates, and the robust radius r_th as circles;
+- ``world/nmpc/prediction`` and ``world/nmpc/obstacles``: the NMPC's predicted trajectory over
+  the horizon and the obstacles' predicted positions;
+- ``world/sonar/beam|returns``: the last ping's beam and the echoes of the last cycle's pings;
+- ``world/measured_pose``: the camera's pose measurement (an arrow along the measured heading);
+- ``camera/image``: overhead frames as JPEG at ``[recording] camera_rate_hz``;
+- ``plots/...``: x, y, psi against the reference; u, v, r against the ESO; each tau_d against its
+  estimate (paper Fig. 6); f_u, f_r (Fig. 7); fin frequencies (Fig. 10b); KF obstacle velocity
+  against the truth (Fig. 8); clearance per obstacle; NMPC solve time.
+
+A default blueprint puts the 3D scene large on the left, the camera and the plots beside it.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import mujoco
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from twin.scenario import Scenario
+
+APPLICATION_ID = "ubvms_twin"
+TIMELINE = "sim_time"
+HULL_HALF_SIZES = (0.475, 0.30, 0.22)  # the visual ellipsoid of models/ubvms/ubvms.xml (m)
+ARM_BODIES = ("arm_base", "upper_arm", "forearm", "wrist")
+CIRCLE_SEGMENTS = 48
+
+# Time series: entity -> the timeseries columns it plots, in order (the loop's column names).
+SERIES = {
+    "plots/pose/x": ("x", "x_ref"),
+    "plots/pose/y": ("y", "y_ref"),
+    "plots/pose/psi": ("psi", "psi_ref"),
+    "plots/pose/cross_track": ("cross_track",),
+    "plots/velocity/u": ("u", "u_hat"),
+    "plots/velocity/v": ("v", "v_hat"),
+    "plots/velocity/r": ("r", "r_hat"),
+    "plots/disturbance/tau_du": ("tau_du", "tau_du_hat"),
+    "plots/disturbance/tau_dv": ("tau_dv", "tau_dv_hat"),
+    "plots/disturbance/tau_dr": ("tau_dr", "tau_dr_hat"),
+    "plots/input/f_u": ("f_u",),
+    "plots/input/f_r": ("f_r",),
+    "plots/fins": ("fin_left_hz", "fin_right_hz"),
+    "plots/nmpc_ms": ("nmpc_ms",),
+}
+TRUTH_COLOUR = (40, 40, 40)
+ESTIMATE_COLOUR = (230, 90, 20)
+
+
+def obstacle_series(i: int) -> dict[str, tuple[str, ...]]:
+    """The per-obstacle plots: KF velocity against the truth (Fig. 8) and the clearance."""
+    return {
+        f"plots/obstacle{i}/vx": (f"obs{i}_vx", f"obs{i}_vx_est"),
+        f"plots/obstacle{i}/vy": (f"obs{i}_vy", f"obs{i}_vy_est"),
+        f"plots/clearance/obs{i}": (f"obs{i}_clearance",),
+    }
+
+
+def _circle(cx: float, cy: float, r: float, z: float) -> np.ndarray:
+    a = np.linspace(0.0, 2.0 * math.pi, CIRCLE_SEGMENTS + 1)
+    return np.column_stack((cx + r * np.cos(a), cy + r * np.sin(a), np.full_like(a, z)))
+
+
+class Recorder:
+    """Writes one run to Rerun. Create it, ``start`` it with the loop, feed it, ``close`` it.
+
+    Args:
+        sc: the scenario (pool, obstacles, recording settings).
+        path: the .rrd file to write, or None.
+        connect: a viewer's gRPC URL to stream to, "" for Rerun's default address, or None.
+    """
+
+    def __init__(self, sc: Scenario, path: Path | None = None, connect: str | None = None) -> None:
+        if path is None and connect is None:
+            raise ValueError("Recorder needs a file, a viewer to connect to, or both")
+        self.sc = sc
+        self.rec = rr.RecordingStream(APPLICATION_ID)
+        sinks: list = []
+        if path is not None:
+            sinks.append(rr.FileSink(str(path)))
+        if connect is not None:
+            sinks.append(rr.GrpcSink(connect) if connect else rr.GrpcSink())
+        self.rec.set_sinks(*sinks, default_blueprint=self.blueprint())
+        self.frame_period_s = (
+            1.0 / sc.recording.camera_rate_hz if sc.recording.camera_rate_hz > 0 else math.inf
+        )
+        self._next_frame_t = 0.0
+        self._renderer: mujoco.Renderer | None = None
+        self._returns: list[np.ndarray] = []
+        self._beam: np.ndarray | None = None
+        self.frames = 0
+        self.rows = 0
+
+    # ------------------------------------------------------------------ layout
+
+    def blueprint(self) -> rrb.Blueprint:
+        """The 3D scene large; the camera and the plots beside it."""
+        n_obs = len(self.sc.obstacles)
+        plots = [
+            rrb.TimeSeriesView(origin="plots/pose", name="pose vs reference"),
+            rrb.TimeSeriesView(origin="plots/velocity", name="velocity vs ESO"),
+            rrb.TimeSeriesView(origin="plots/disturbance", name="disturbance vs ESO (Fig. 6)"),
+            rrb.TimeSeriesView(origin="plots/input", name="f_u, f_r (Fig. 7)"),
+            rrb.TimeSeriesView(origin="plots/fins", name="fin frequencies (Fig. 10b)"),
+        ]
+        plots += [
+            rrb.TimeSeriesView(origin=f"plots/obstacle{i}", name=f"obstacle {i} velocity (Fig. 8)")
+            for i in range(n_obs)
+        ]
+        if n_obs:
+            plots.append(rrb.TimeSeriesView(origin="plots/clearance", name="clearance"))
+        plots.append(rrb.TimeSeriesView(origin="plots/nmpc_ms", name="NMPC solve time (ms)"))
+        return rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Spatial3DView(origin="world", name="scene"),
+                rrb.Vertical(
+                    rrb.Spatial2DView(origin="camera", name="overhead camera"),
+                    rrb.Tabs(*plots),
+                    row_shares=[1, 1],
+                ),
+                column_shares=[3, 2],
+            ),
+            collapse_panels=True,
+        )
+
+    # ------------------------------------------------------------------ static scene
+
+    def start(self, model: mujoco.MjModel, path_xy: np.ndarray, vehicle_z: float) -> None:
+        """Log what never changes: frames, the pool, the reference path, series styles."""
+        rec, sc = self.rec, self.sc
+        self._model = model
+        self._vehicle_z = vehicle_z
+        self._data = mujoco.MjData(model)
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        (lx, ly), (cx, cy), depth = sc.pool.size_m, sc.pool.center_m, sc.pool.depth_m
+        rec.log(
+            "world/pool/floor",
+            rr.Boxes3D(
+                centers=[[cx, cy, -0.05]], half_sizes=[[lx / 2, ly / 2, 0.05]], colors=[(150, 190, 210)]
+            ),
+            static=True,
+        )
+        t, hz = 0.2, (depth + 0.2) / 2
+        rec.log(
+            "world/pool/walls",
+            rr.Boxes3D(
+                centers=[
+                    [cx + lx / 2 + t / 2, cy, hz],
+                    [cx - lx / 2 - t / 2, cy, hz],
+                    [cx, cy + ly / 2 + t / 2, hz],
+                    [cx, cy - ly / 2 - t / 2, hz],
+                ],
+                half_sizes=[[t / 2, ly / 2 + t, hz]] * 2 + [[lx / 2 + t, t / 2, hz]] * 2,
+                colors=[(200, 215, 220)],
+            ),
+            static=True,
+        )
+        z = vehicle_z
+        rec.log(
+            "world/path",
+            rr.LineStrips3D(
+                [np.column_stack((path_xy, np.full(len(path_xy), z)))], colors=[(30, 160, 60)], radii=[0.01]
+            ),
+            static=True,
+        )
+        rec.log(
+            "world/vehicle/hull",
+            rr.Ellipsoids3D(half_sizes=[HULL_HALF_SIZES], colors=[(237, 140, 31)], fill_mode="solid"),
+            static=True,
+        )
+        series = dict(SERIES)
+        for i in range(len(sc.obstacles)):
+            series.update(obstacle_series(i))
+        for entity, cols in series.items():
+            colours = [TRUTH_COLOUR, ESTIMATE_COLOUR][: len(cols)]
+            rec.log(entity, rr.SeriesLines(names=list(cols), colors=colours), static=True)
+        self._series = series
+
+    # ------------------------------------------------------------------ per cycle
+
+    def ping(
+        self,
+        ping_angle_rad: float,
+        ranges_m: np.ndarray,
+        pose: tuple[float, float, float],
+        offset: tuple[float, float],
+    ) -> None:
+        """One sonar ping placed with the believed pose: kept until the next control cycle."""
+        x, y, psi = pose
+        c, s = math.cos(psi), math.sin(psi)
+        ox, oy = x + c * offset[0] - s * offset[1], y + s * offset[0] + c * offset[1]
+        a = psi + ping_angle_rad
+        z = self._vehicle_z
+        self._beam = np.array(
+            [
+                [ox, oy, z],
+                [
+                    ox + self.sc.sensors.sonar.max_range_m * math.cos(a),
+                    oy + self.sc.sensors.sonar.max_range_m * math.sin(a),
+                    z,
+                ],
+            ]
+        )
+        if len(ranges_m):
+            r = np.asarray(ranges_m)
+            self._returns.append(
+                np.column_stack((ox + r * math.cos(a), oy + r * math.sin(a), np.full(len(r), z)))
+            )
+
+    def control(
+        self,
+        row: dict[str, float],
+        qpos: np.ndarray,
+        x_pred: np.ndarray | None,
+        obstacles_pred: np.ndarray,
+        obstacle_radii: tuple[float, ...],
+    ) -> None:
+        """One control cycle: the scene and every plot at ``row["t"]`` (the time series row)."""
+        rec = self.rec
+        rec.set_time(TIMELINE, duration=float(row["t"]))
+        z = self._vehicle_z
+        rec.log(
+            "world/vehicle",
+            rr.Transform3D(
+                translation=[row["x"], row["y"], z],
+                rotation=rr.RotationAxisAngle(axis=[0, 0, 1], radians=row["psi"]),
+            ),
+        )
+        self._data.qpos[:] = qpos
+        mujoco.mj_kinematics(self._model, self._data)
+        links = np.array([self._data.xpos[self._model.body(f"ubvms/{b}").id] for b in ARM_BODIES])
+        rec.log("world/arm", rr.LineStrips3D([links], colors=[(160, 160, 170)], radii=[0.02]))
+        if math.isfinite(row["x_meas"]):
+            rec.log(
+                "world/measured_pose",
+                rr.Arrows3D(
+                    origins=[[row["x_meas"], row["y_meas"], z + 0.35]],
+                    vectors=[[0.4 * math.cos(row["psi_meas"]), 0.4 * math.sin(row["psi_meas"]), 0.0]],
+                    colors=[(20, 120, 230)],
+                ),
+            )
+        n_obs = len(obstacle_radii)
+        if n_obs:
+            truth = np.array([[row[f"obs{i}_x"], row[f"obs{i}_y"], z] for i in range(n_obs)])
+            rec.log(
+                "world/obstacles/truth",
+                rr.Points3D(truth, radii=list(obstacle_radii), colors=[(210, 50, 50)]),
+            )
+            est = [(row[f"obs{i}_x_est"], row[f"obs{i}_y_est"], row[f"obs{i}_r_th"]) for i in range(n_obs)]
+            seen = [e for e in est if math.isfinite(e[0])]
+            rec.log(
+                "world/obstacles/estimate",
+                rr.Points3D([[e[0], e[1], z] for e in seen], radii=[0.05], colors=[ESTIMATE_COLOUR]),
+            )
+            rec.log(
+                "world/obstacles/r_th",
+                rr.LineStrips3D([_circle(e[0], e[1], e[2], z) for e in seen], colors=[ESTIMATE_COLOUR]),
+            )
+        if x_pred is not None:
+            rec.log(
+                "world/nmpc/prediction",
+                rr.LineStrips3D(
+                    [np.column_stack((x_pred[:, :2], np.full(len(x_pred), z)))], colors=[(120, 40, 200)]
+                ),
+            )
+        rec.log(
+            "world/nmpc/obstacles",
+            rr.LineStrips3D(
+                [np.column_stack((p[:, :2], np.full(len(p), z))) for p in obstacles_pred],
+                colors=[(200, 120, 200)],
+            ),
+        )
+        if self._beam is not None:
+            rec.log("world/sonar/beam", rr.LineStrips3D([self._beam], colors=[(40, 200, 200)]))
+            pts = np.vstack(self._returns) if self._returns else np.zeros((0, 3))
+            rec.log("world/sonar/returns", rr.Points3D(pts, radii=[0.02], colors=[(40, 200, 200)]))
+            self._returns = []
+        for entity, cols in self._series.items():
+            rec.log(entity, rr.Scalars([row[c] for c in cols]))
+        self.rows += 1
+
+    def frame_due(self, t: float) -> bool:
+        """True when a camera frame should be recorded at t (s)."""
+        return t + 1e-9 >= self._next_frame_t
+
+    def frame(self, t: float, data: mujoco.MjData) -> None:
+        """Render the overhead camera (the recording's own, noise-free) and log it as JPEG."""
+        rc = self.sc.recording
+        if self._renderer is None:
+            w = rc.camera_width
+            h = round(w * 3 / 4)
+            self._renderer = mujoco.Renderer(self._model, h, w)
+        r = self._renderer
+        r.update_scene(data, camera="overhead")
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
+        rgb = r.render()
+        ok, jpeg = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, rc.jpeg_quality])
+        if not ok:
+            raise RuntimeError("JPEG encoding of a camera frame failed")
+        self.rec.set_time(TIMELINE, duration=float(t))
+        self.rec.log("camera/image", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
+        self.frames += 1
+        self._next_frame_t += self.frame_period_s
+
+    def close(self) -> None:
+        """Flush and release the sinks and the renderer."""
+        self.rec.flush()
+        self.rec.disconnect()
+        if self._renderer is not None:
+            self._renderer.close()
