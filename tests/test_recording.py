@@ -155,3 +155,15 @@ def test_connect_streams_to_a_live_viewer(tmp_path: Path) -> None:
     streamed, saved = _read(live), _read(out / "recording.rrd")
     assert streamed["world/vehicle"]["rows"] == saved["world/vehicle"]["rows"] == len(ts["t"])
     assert streamed["camera/image"]["rows"] == saved["camera/image"]["rows"] > 0
+
+
+@pytest.mark.parametrize("url", ["rerun+http://127.0.0.1:{port}/proxy", "http://nohost"])
+def test_connect_to_nothing_is_bad_input(tmp_path: Path, url: str) -> None:
+    """No viewer listening (or no URL at all): one line, exit 2, nothing written, no hang."""
+    out = tmp_path / "run"
+    res = run_twin(
+        "run", "scenarios/pool_line.toml", "--out", str(out), "--connect", url.format(port=_free_port())
+    )
+    assert res.returncode == 2, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "--connect" in res.stderr
+    assert not out.exists()

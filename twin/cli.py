@@ -75,10 +75,17 @@ def _cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / sc.scenario.name
     if out.exists() and not out.is_dir():
         raise ScenarioError(f"--out {out}: exists and is not a directory")
+    record = not args.no_record
+    if args.connect is not None:
+        from twin.recording import DEFAULT_VIEWER_URL, check_viewer
+
+        try:
+            check_viewer(args.connect or DEFAULT_VIEWER_URL)
+        except ValueError as exc:
+            raise ScenarioError(str(exc)) from None
     loop = ClosedLoop(sc, seed=args.seed)
     progress = terminal_progress if sys.stderr.isatty() else None
     recorder, rrd_tmp = None, None
-    record = not args.no_record
     if record or args.connect is not None:
         from twin.recording import Recorder
 
@@ -93,7 +100,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         result = loop.run(progress, recorder)
         if recorder is not None:
-            recorder.close()
+            try:
+                recorder.close()
+            except RuntimeError as exc:  # a live viewer that went away mid-run: say so, keep the file
+                print(f"twin: warning: the recording was not fully delivered: {exc}", file=sys.stderr)
             if rrd_tmp is not None:
                 os.chmod(rrd_tmp, 0o644)
                 os.replace(rrd_tmp, out / "recording.rrd")

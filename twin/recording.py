@@ -36,6 +36,8 @@ import rerun.blueprint as rrb
 from twin.scenario import Scenario
 
 APPLICATION_ID = "ubvms_twin"
+DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"  # where a plain `rerun` listens
+FLUSH_TIMEOUT_S = 30.0
 TIMELINE = "sim_time"
 HULL_HALF_SIZES = (0.475, 0.30, 0.22)  # the visual ellipsoid of models/ubvms/ubvms.xml (m)
 ARM_BODIES = ("arm_base", "upper_arm", "forearm", "wrist")
@@ -94,7 +96,7 @@ class Recorder:
         if path is not None:
             sinks.append(rr.FileSink(str(path)))
         if connect is not None:
-            sinks.append(rr.GrpcSink(connect) if connect else rr.GrpcSink())
+            sinks.append(rr.GrpcSink(connect or DEFAULT_VIEWER_URL))
         self.rec.set_sinks(*sinks, default_blueprint=self.blueprint())
         self.frame_period_s = (
             1.0 / sc.recording.camera_rate_hz if sc.recording.camera_rate_hz > 0 else math.inf
@@ -319,8 +321,48 @@ class Recorder:
         self._next_frame_t += self.frame_period_s
 
     def close(self) -> None:
-        """Flush and release the sinks and the renderer."""
-        self.rec.flush()
-        self.rec.disconnect()
-        if self._renderer is not None:
-            self._renderer.close()
+        """Flush and release the sinks and the renderer.
+
+        Raises:
+            RuntimeError: the data could not be delivered within FLUSH_TIMEOUT_S (a viewer that
+                went away mid-run); the file sink, if any, is complete regardless.
+        """
+        try:
+            self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        finally:
+            if self._renderer is not None:
+                self._renderer.close()
+                self._renderer = None
+            self.rec.disconnect()
+
+
+def viewer_address(url: str) -> tuple[str, int]:
+    """(host, port) of a Rerun gRPC URL such as rerun+http://127.0.0.1:9876/proxy.
+
+    Raises:
+        ValueError: not a URL with a host and a port.
+    """
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    if not parts.scheme.startswith("rerun") or not parts.hostname or parts.port is None:
+        raise ValueError(f"--connect {url}: expected a Rerun gRPC URL like {DEFAULT_VIEWER_URL}")
+    return parts.hostname, parts.port
+
+
+def check_viewer(url: str, timeout_s: float = 2.0) -> None:
+    """Fail early, before a run starts, when nothing listens at the viewer's address.
+
+    Raises:
+        ValueError: a malformed URL, or no viewer listening there.
+    """
+    import socket
+
+    host, port = viewer_address(url)
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            pass
+    except OSError:
+        raise ValueError(
+            f"--connect {url}: no Rerun viewer is listening there (start one with `rerun`)"
+        ) from None
