@@ -189,7 +189,7 @@ class ClosedLoop:
         self.nmpc.reset()
         tau = np.zeros(2)  # the commanded [f_u, f_r], held between control cycles
         freqs = (0.0, 0.0)
-        last_ctrl_pose = np.zeros(3)
+        last_ctrl_pose: np.ndarray | None = None  # the pose the last control cycle saw
         s_est = s_true = s_ref = 0.0
         rows: list[list[float]] = []
         solve_ms: list[float] = []
@@ -240,7 +240,7 @@ class ClosedLoop:
                         d_hat = self.eso.disturbance_force
                     else:
                         x_m, y_m, psi_m = meas
-                        dp = meas - last_ctrl_pose if rows else np.zeros(3)
+                        dp = meas - last_ctrl_pose if last_ctrl_pose is not None else np.zeros(3)
                         dp[2] = (dp[2] + math.pi) % (2.0 * math.pi) - math.pi  # across +-pi
                         dp /= ts
                         cps, sps = math.cos(psi_m), math.sin(psi_m)
