@@ -10,6 +10,7 @@ import csv
 import shutil
 import socket
 import subprocess
+import sys
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -22,6 +23,10 @@ from rerun.chunk import RrdReader
 from twin.recording import SERIES, obstacle_series
 
 SIXTY_S = ("--set", "scenario.duration_s=60", "--set", "path.goal_tolerance_m=1e-9")
+# The `rerun` command that rerun-sdk installs beside this interpreter (make test does not put the
+# virtual environment's bin directory on PATH).
+_BESIDE = Path(sys.executable).parent / "rerun"
+RERUN_CLI = str(_BESIDE) if _BESIDE.exists() else shutil.which("rerun")
 
 
 def _read(path: Path) -> dict[str, dict]:
@@ -130,14 +135,14 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.skipif(shutil.which("rerun") is None, reason="the rerun CLI comes with rerun-sdk")
+@pytest.mark.skipif(RERUN_CLI is None, reason="the rerun CLI comes with rerun-sdk")
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # a server stopped mid-stream writes none
 def test_connect_streams_to_a_live_viewer(tmp_path: Path) -> None:
     """A headless Rerun server (``rerun --save``) receives the stream while the run goes on."""
     port = _free_port()
     live = tmp_path / "live.rrd"
     server = subprocess.Popen(
-        [shutil.which("rerun"), "--save", str(live), "--port", str(port)],
+        [RERUN_CLI, "--save", str(live), "--port", str(port)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
