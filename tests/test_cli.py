@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 from conftest import run_twin
 
 
@@ -24,3 +26,20 @@ def test_drive_bad_input_exits_2_with_one_line() -> None:
         assert res.returncode == 2, (args, res.stderr)
         assert len(res.stderr.strip().splitlines()) == 1, res.stderr
         assert res.stdout == ""
+
+
+def test_summary_is_strict_json_when_a_figure_has_no_samples(tmp_path) -> None:
+    """A camera that never finds the marker: the NMPC never solves, so its times are null, not NaN."""
+    out = tmp_path / "run"
+    res = run_twin(
+        "run", "scenarios/pool_line.toml", "--out", str(out), "--no-record",
+        "--set", "sensors.camera.blur_sigma_px=8", "--set", "scenario.duration_s=2",
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+
+    def refuse(name: str) -> None:
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    summary = json.loads((out / "summary.json").read_text(), parse_constant=refuse)
+    assert summary["nmpc_ms"] == {"median": None, "p95": None, "max": None}
+    assert summary["sensors"]["camera"]["misses"] == summary["sensors"]["camera"]["frames"] == 21

@@ -59,6 +59,17 @@ def _cmd_drive(args: argparse.Namespace) -> int:
     return 0
 
 
+def _json_ready(value: object) -> object:
+    """NaN and infinities (a figure with no samples, e.g. no NMPC solve) as null: strict JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    return value
+
+
 def _write_atomic(path: Path, text: str) -> None:
     """Write via a temporary file and rename, so a crash never leaves a half-written file."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
@@ -117,7 +128,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     header = ",".join(result.columns)
     lines = [header] + [",".join(f"{v:.6g}" for v in row) for row in result.rows]
     _write_atomic(out / "timeseries.csv", "\n".join(lines) + "\n")
-    _write_atomic(out / "summary.json", json.dumps(result.summary, indent=2) + "\n")
+    _write_atomic(
+        out / "summary.json", json.dumps(_json_ready(result.summary), indent=2, allow_nan=False) + "\n"
+    )
     s = result.summary
     clearance = "n/a" if s["clearance_m"] is None else f"{s['clearance_m']:.3f} m"
     print(
