@@ -33,6 +33,7 @@ Only NumPy is used: this runs unchanged on the vehicle.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -143,9 +144,19 @@ class ExtendedStateObserver:
         """Take a pose measurement (m, m, rad) made ``dt`` s after the previous one (or, after
         ``coast`` calls, ``dt`` s after the coasting ended), with the input f_u (N), f_r (N m) applied
         over that interval, and integrate the observers up to its time."""
+        self.update_segments(x, y, psi, ((f_u, f_r, dt),))
+
+    def update_segments(
+        self, x: float, y: float, psi: float, segments: Sequence[tuple[float, float, float]]
+    ) -> None:
+        """``update`` for an interval over which the input changed: ``segments`` are the
+        consecutive (f_u N, f_r N m, duration s) pieces from the previous measurement (or the end
+        of coasting) to this one, e.g. a control cycle that fell between two camera frames."""
         if not self._initialised:
             self.reset(x, y, psi)
             return
+        segments = [(float(a), float(b), float(d)) for a, b, d in segments if d > 0.0]
+        dt = sum(d for _, _, d in segments)
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"update needs dt > 0, got {dt}")
         psi_new = _wrap(float(psi))
@@ -161,7 +172,10 @@ class ExtendedStateObserver:
         # them interpolated linearly (first-order hold) over the whole span since the last measurement,
         # which includes any coasting.
         span = self._t_since + dt
-        self._integrate(f_u, f_r, dt, meas=(dpsi / span, dzeta / span, dchi / span))
+        rates = (dpsi / span, dzeta / span, dchi / span)
+        for f_u, f_r, d in segments:
+            self._integrate(f_u, f_r, d, meas=rates)
+            self._t_since += d  # where the next segment starts on the interpolated measurement
         # Re-base on the new measurement: keep only the estimate's offset from it.
         self._zeta_rel -= dzeta
         self._chi_rel -= dchi

@@ -303,12 +303,14 @@ def horizon_reference(
     path_ref = np.asarray(path_ref, dtype=float)
     r = np.diff(path_ref[:, 2]) / ts_s
     # The reference points advance at speed_mps along the path, so that is the vehicle's speed
-    # over ground: u = sqrt(U^2 - v^2). v depends on u; the fixed point converges in a few steps
-    # (|dv/du| = m11 |r| / d22 < 1 for any yaw rate the fins reach).
+    # over ground: u = sqrt(U^2 - v^2). v depends on u; the fixed point contracts with the factor
+    # (m11 |r| / d22) |v| / u, far below 1 at the paper's rates (|v| << u), so 8 steps are plenty.
     u = np.full_like(r, speed_mps)
-    for _ in range(4):
-        v = np.clip((sway_force_n - model.m11 * u * r) / model.d22, -0.9 * speed_mps, 0.9 * speed_mps)
-        u = np.sqrt(speed_mps**2 - v**2)
+    v = np.zeros_like(r)
+    if model.d22 > 0.0:  # without sway damping there is no steady sway: keep v = 0
+        for _ in range(8):
+            v = np.clip((sway_force_n - model.m11 * u * r) / model.d22, -0.9 * speed_mps, 0.9 * speed_mps)
+            u = np.sqrt(speed_mps**2 - v**2)
     beta = np.arctan2(v, u)
     xref = np.empty((len(r), 6))
     xref[:, :2] = path_ref[:-1, :2]

@@ -83,7 +83,8 @@ class ObstacleTrack:
     def __init__(self, cfg: TrackingConfig, z: tuple[float, float], t: float) -> None:
         """Start a track from its first measured position z (m) taken at time t (s).
 
-        The velocity is unknown: zero with std cfg.init_velocity_std until the second scan.
+        The velocity is unknown: zero with std cfg.init_velocity_std until a measurement at least
+        cfg.min_start_baseline_s later starts it (the two-scan start).
         """
         self.cfg = cfg
         self._r = cfg.meas_std_m**2 * np.eye(2)

@@ -42,6 +42,23 @@ MARKER_SITE = "ubvms/marker"
 CAMERA_NAME = "overhead"
 
 
+def current_kinematics(model: mujoco.MjModel, data: mujoco.MjData, scratch: mujoco.MjData) -> mujoco.MjData:
+    """``scratch`` holding the geometry of ``data``'s current state, for rendering.
+
+    After ``mj_step`` the geom and site poses in ``data`` still belong to the state before the
+    step (kinematics run at the start of a step), one step behind ``qpos``; a frame rendered from
+    them would show the vehicle 2 ms late (0.8 mm at full speed). The twin's data is never
+    written: the state is copied and its kinematics computed in ``scratch``.
+    """
+    scratch.qpos[:] = data.qpos
+    scratch.mocap_pos[:] = data.mocap_pos
+    scratch.mocap_quat[:] = data.mocap_quat
+    scratch.time = data.time
+    mujoco.mj_kinematics(model, scratch)
+    mujoco.mj_camlight(model, scratch)
+    return scratch
+
+
 def marker_pattern(marker_id: int = MARKER_ID) -> np.ndarray:
     """The marker's cells as OpenCV draws them: (6, 6) bool, True = black, row 0 = top."""
     d = cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY)
@@ -86,13 +103,13 @@ class OverheadCamera:
         # (w/2 - 1/2, h/2 - 1/2) in OpenCV's pixel-centre coordinates.
         self.focal_px = (h / 2.0) / math.tan(math.radians(float(model.cam_fovy[cam_id])) / 2.0)
         self.principal_px = np.array([w / 2.0 - 0.5, h / 2.0 - 0.5])
-        mujoco.mj_kinematics(model, data)
-        mujoco.mj_camlight(model, data)
-        self._cam_pos = data.cam_xpos[cam_id].copy()
+        self._scratch = mujoco.MjData(model)
+        now = current_kinematics(model, data, self._scratch)
+        self._cam_pos = now.cam_xpos[cam_id].copy()
         # Camera axes in the world: MuJoCo's camera looks along -z with y up; OpenCV's looks along
         # +z with y down.
-        self._r_world_cv = data.cam_xmat[cam_id].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
-        self.plane_z = float(data.site_xpos[site_id][2])  # the vehicle's known depth: the marker plane
+        self._r_world_cv = now.cam_xmat[cam_id].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
+        self.plane_z = float(now.site_xpos[site_id][2])  # the vehicle's known depth: the marker plane
         det_params = cv2.aruco.DetectorParameters()
         # Corners from lines fitted to the marker's contour: with cells about 5 px wide a sub-pixel
         # corner window reaches into the neighbouring cells. Measured over 40 random poses at
@@ -122,7 +139,7 @@ class OverheadCamera:
 
     def _render(self, renderer: mujoco.Renderer, window: tuple[int, int, int, int] | None) -> np.ndarray:
         """Render the camera; ``window`` = (col0, row0, cols, rows) of the full image, or None."""
-        renderer.update_scene(self.data, camera=self._cam_id)
+        renderer.update_scene(current_kinematics(self.model, self.data, self._scratch), camera=self._cam_id)
         flags = renderer.scene.flags
         # A diffusely lit indoor pool seen from above: no shadow map (50 ms a frame on the CPU
         # renderer for a shadow 1 m below the marker), no reflections, no sky.

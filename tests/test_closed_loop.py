@@ -77,16 +77,16 @@ def test_missed_frames_make_the_eso_coast() -> None:
     tw.reset(0)
     eso = ExtendedStateObserver(controller_model(sc), EsoGains.bandwidth(3.6, 2.4, 2.4))
     ps = PoseSensing(sc, tw, eso, seed=0)
-    tau = np.array([10.0, 0.0])
+    ps.note_input(0.0, np.array([10.0, 0.0]))
     ps.capture(0.0, tw.truth())
-    ps.deliver(0.05, tau)
+    ps.deliver(0.05)
     assert ps.initialised and ps.t_eso == 0.0
     blind = OverheadCamera(tw.model, tw.data, CameraParams(blur_sigma_px=8.0), np.random.default_rng(0))
     ps.close()
     ps.camera = blind
     u0 = eso.velocity[0]
     ps.capture(0.1, tw.truth())
-    ps.deliver(0.15, tau)
+    ps.deliver(0.15)
     blind.close()
     assert blind.misses == 1
     assert ps.t_eso == pytest.approx(0.1)  # the ESO moved on to the missed frame's time

@@ -354,6 +354,27 @@ BAD = [
         "must be <= 1280",
     ),
     Bad(
+        "camera_not_4_3",
+        BASE + "[sensors.camera]\nwidth = 960\nheight = 960\n",
+        "sensors.camera.width",
+        "960",
+        "framed for a 4:3 image",
+    ),
+    Bad(
+        "camera_rate_off_the_step",
+        BASE + "[sensors.camera]\nrate_hz = 30.0\n",
+        "sensors.camera.rate_hz",
+        "30.0",
+        "its period must be a whole number of physics.timestep_s (0.002 s)",
+    ),
+    Bad(
+        "control_period_off_the_step",
+        BASE + "[controller]\nts_s = 0.201\n",
+        "controller.ts_s",
+        "0.201",
+        "its period must be a whole number of physics.timestep_s",
+    ),
+    Bad(
         "sonar_mode",
         BASE + '[sensors.sonar]\nmode = "sidescan"\n',
         "sensors.sonar.mode",

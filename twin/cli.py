@@ -94,34 +94,37 @@ def _cmd_run(args: argparse.Namespace) -> int:
             check_viewer(args.connect or DEFAULT_VIEWER_URL)
         except ValueError as exc:
             raise ScenarioError(str(exc)) from None
-    loop = ClosedLoop(sc, seed=args.seed)
     progress = terminal_progress if sys.stderr.isatty() else None
-    recorder, rrd_tmp = None, None
-    if record or args.connect is not None:
-        from twin.recording import Recorder
-
-        if record:
-            out.mkdir(parents=True, exist_ok=True)
-            # Written under a temporary name and renamed when the run is done: an interrupted run
-            # leaves no half-written recording.rrd.
-            fd, name = tempfile.mkstemp(dir=out, prefix=".recording.rrd.")
-            os.close(fd)
-            rrd_tmp = Path(name)
-        recorder = Recorder(sc, path=rrd_tmp, connect=args.connect)
+    recorder, rrd_tmp, done = None, None, False
+    created = not out.exists()
     try:
-        result = loop.run(progress, recorder)
+        if record or args.connect is not None:
+            from twin.recording import Recorder
+
+            if record:
+                out.mkdir(parents=True, exist_ok=True)
+                # Written under a temporary name and renamed when the run is done: an interrupted
+                # run leaves no half-written recording.rrd.
+                fd, name = tempfile.mkstemp(dir=out, prefix=".recording.rrd.")
+                os.close(fd)
+                rrd_tmp = Path(name)
+            recorder = Recorder(sc, path=rrd_tmp, connect=args.connect)
+        result = ClosedLoop(sc, seed=args.seed).run(progress, recorder)
+        done = True
+    finally:
         if recorder is not None:
             try:
                 recorder.close()
             except RuntimeError as exc:  # a live viewer that went away mid-run: say so, keep the file
                 print(f"twin: warning: the recording was not fully delivered: {exc}", file=sys.stderr)
-            if rrd_tmp is not None:
+        if rrd_tmp is not None:
+            if done:
                 os.chmod(rrd_tmp, 0o644)
                 os.replace(rrd_tmp, out / "recording.rrd")
-                rrd_tmp = None
-    finally:
-        if rrd_tmp is not None:
-            rrd_tmp.unlink(missing_ok=True)
+            else:
+                rrd_tmp.unlink(missing_ok=True)
+                if created and not any(out.iterdir()):
+                    out.rmdir()
     if progress is not None:
         sys.stderr.write("\n")
     out.mkdir(parents=True, exist_ok=True)

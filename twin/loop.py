@@ -84,7 +84,7 @@ def timeseries_columns(n_obstacles: int) -> list[str]:
 
 
 class ClosedLoop:
-    """One scenario run with the paper's stack on the scenario's sensors."""
+    """One scenario run with the paper's stack on the scenario's sensors (one ``run`` each)."""
 
     def __init__(self, scenario: Scenario, seed: int | None = None) -> None:
         sc = scenario
@@ -121,7 +121,7 @@ class ClosedLoop:
         self.slots = max(1, n_obs if sc.sensors.sonar.mode == "ideal" else n_obs + SPARE_OBSTACLE_SLOTS)
         self.nmpc = Nmpc(
             NmpcConfig(
-                ts_s=c.ts_s,
+                ts_s=round(c.ts_s / sc.physics.timestep_s) * sc.physics.timestep_s,  # the loop's Ts
                 horizon=c.np,
                 moves=c.nc,
                 qx=c.qx,
@@ -135,6 +135,7 @@ class ClosedLoop:
             self.params,
             self.fins,
         )
+        self._ran = False
         self.pose = PoseSensing(sc, self.tw, self.eso, self.seed)
         self.obstacles = ObstacleSensing(sc, self.tw, self.tracker, self.seed)
 
@@ -143,6 +144,9 @@ class ClosedLoop:
     ) -> RunResult:
         """Run to the goal or the scenario's duration; ``progress(t, duration)`` is called each
         simulated second; a ``recorder`` (twin/recording.py) gets the scene, frames and plots."""
+        if self._ran:
+            raise RuntimeError("a ClosedLoop runs once: make a new one for another run")
+        self._ran = True
         try:
             return self._run(progress, recorder)
         finally:
@@ -189,7 +193,8 @@ class ClosedLoop:
         self.nmpc.reset()
         tau = np.zeros(2)  # the commanded [f_u, f_r], held between control cycles
         freqs = (0.0, 0.0)
-        last_ctrl_pose: np.ndarray | None = None  # the pose the last control cycle saw
+        last_ctrl_pose: tuple[np.ndarray, float] | None = None  # the last new pose seen, its time
+        diff_vel = np.zeros(3)  # the differentiated-pose velocity (no ESO)
         s_est = s_true = s_ref = 0.0
         rows: list[list[float]] = []
         solve_ms: list[float] = []
@@ -218,7 +223,7 @@ class ClosedLoop:
             t = tw.time
             if k % n_cam == 0:
                 pose.capture(t, truth)
-            pose.deliver(t, tau)
+            pose.deliver(t)
             if n_obs and k % n_metric == 0 and k > 0:
                 last_clear = monitor.sample(truth[0], truth[1], tw.obstacle_states()[:, :2])
             self.obstacles.step(k, t, pose)
@@ -239,14 +244,21 @@ class ClosedLoop:
                         x_m, y_m, psi_m = est
                         d_hat = self.eso.disturbance_force
                     else:
+                        # Velocities from differentiating the pose: between the two latest frames
+                        # this cycle has seen, over their capture times (held if no new frame came).
                         x_m, y_m, psi_m = meas
-                        dp = meas - last_ctrl_pose if last_ctrl_pose is not None else np.zeros(3)
-                        dp[2] = (dp[2] + math.pi) % (2.0 * math.pi) - math.pi  # across +-pi
-                        dp /= ts
-                        cps, sps = math.cos(psi_m), math.sin(psi_m)
-                        vel = np.array([cps * dp[0] + sps * dp[1], -sps * dp[0] + cps * dp[1], dp[2]])
+                        if last_ctrl_pose is not None and pose.t_measured > last_ctrl_pose[1]:
+                            dp = meas - last_ctrl_pose[0]
+                            dp[2] = (dp[2] + math.pi) % (2.0 * math.pi) - math.pi  # across +-pi
+                            dp /= pose.t_measured - last_ctrl_pose[1]
+                            cps, sps = math.cos(psi_m), math.sin(psi_m)
+                            diff_vel = np.array(
+                                [cps * dp[0] + sps * dp[1], -sps * dp[0] + cps * dp[1], dp[2]]
+                            )
+                        vel = diff_vel
                         d_hat = np.zeros(3)
-                    last_ctrl_pose = meas.copy()
+                    if last_ctrl_pose is None or pose.t_measured > last_ctrl_pose[1]:
+                        last_ctrl_pose = (meas.copy(), pose.t_measured)
                     x0 = np.array([x_m, y_m, psi_m, *vel])
                     s_est, _ = self.path.closest(x_m, y_m, s_hint=s_est)
                     s_ref = progress_target(s_est, s_ref, u_ref * ts, c.reference_lead_m)
@@ -260,6 +272,7 @@ class ClosedLoop:
                     freqs = self.fins.to_frequencies(*res.u)
                     tw.set_fin_frequencies(*freqs)
                     tau = np.array(self.fins.to_wrench(*freqs))
+                    pose.note_input(t, tau)
 
                 # --- the truth, for the metrics
                 s_true, e_true = self.path.closest(truth[0], truth[1], s_hint=s_true)

@@ -33,6 +33,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from sensors.camera import current_kinematics
 from twin.scenario import Scenario
 
 APPLICATION_ID = "ubvms_twin"
@@ -308,7 +309,7 @@ class Recorder:
             h = round(w * 3 / 4)
             self._renderer = mujoco.Renderer(self._model, h, w)
         r = self._renderer
-        r.update_scene(data, camera="overhead")
+        r.update_scene(current_kinematics(self._model, data, self._data), camera="overhead")
         r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
         r.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
         rgb = r.render()

@@ -272,8 +272,10 @@ class CameraConfig:
     noise_std: tuple[float, float, float] = _f(
         (0.002, 0.002, 0.0035), "ideal: pose noise std [x m, y m, psi rad]", ge=0.0
     )
-    width: int = _f(1280, "rendered: image width (px), at most the model's offscreen 1280", ge=64, le=1280)
-    height: int = _f(960, "rendered: image height (px), at most the model's offscreen 960", ge=48, le=960)
+    width: int = _f(
+        1280, "rendered: image width (px), 4:3 with height, 640 to the offscreen 1280", ge=640, le=1280
+    )
+    height: int = _f(960, "rendered: image height (px), 480 to the offscreen 960", ge=480, le=960)
     image_noise_std: float = _f(2.0, "rendered: Gaussian pixel noise (8-bit grey levels)", ge=0.0, le=60.0)
     blur_sigma_px: float = _f(0.0, "rendered: Gaussian optical blur sigma (px); 0 = sharp", ge=0.0, le=10.0)
     roi_px: int = _f(128, "rendered: least side of the tracking window (px); 0 = always the full frame", ge=0)
@@ -318,7 +320,7 @@ class SonarConfig:
     ping_overhead_s: float = _f(
         0.0223, "scanning: per-ping overhead (s); Ping360: 10 s per turn at 1 grad, 2 m", ge=0.0
     )
-    bin_m: float = _f(0.025, "scanning: range bin (m)", gt=0.0)
+    bin_m: float = _f(0.025, "scanning: range bin (m)", ge=0.001, le=1.0)
     range_noise_std_m: float = _f(0.01, "scanning: additive range noise std (m)", ge=0.0)
     range_noise_frac: float = _f(0.005, "scanning: multiplicative range noise std (fraction)", ge=0.0)
     wall_margin_m: float = _f(0.35, "scanning: echoes this close to the pool's walls are walls (m)", ge=0.0)
@@ -599,7 +601,32 @@ def _inside_pool(pool: PoolConfig, xy: tuple[float, float], margin: float) -> bo
     return all(abs(xy[i] - pool.center_m[i]) <= pool.size_m[i] / 2 - margin for i in range(2))
 
 
+def _check_clocks(sc: Scenario) -> None:
+    """Every clock ticks on physics steps: its period must be a whole number of them."""
+    dt = sc.physics.timestep_s
+    cam, son = sc.sensors.camera, sc.sensors.sonar
+    periods = [("controller.ts_s", sc.controller.ts_s, sc.controller.ts_s)]
+    if cam.rate_hz is not None:
+        periods.append(("sensors.camera.rate_hz", cam.rate_hz, 1.0 / cam.rate_hz))
+    if son.mode == "ideal" and son.scan_period_s is not None:
+        periods.append(("sensors.sonar.scan_period_s", son.scan_period_s, son.scan_period_s))
+    for key, value, period in periods:
+        n = period / dt
+        if round(n) < 1 or abs(n - round(n)) > 1e-6 * max(1.0, n):
+            raise _fail(
+                sc.source, key, value, f"its period must be a whole number of physics.timestep_s ({dt:g} s)"
+            )
+
+
 def _check_sensors(sc: Scenario) -> None:
+    cam = sc.sensors.camera
+    if cam.width * 3 != cam.height * 4:
+        raise _fail(
+            sc.source,
+            "sensors.camera.width",
+            cam.width,
+            f"with height {cam.height}: the overhead camera is framed for a 4:3 image (e.g. 1280 x 960)",
+        )
     son = sc.sensors.sonar
     if son.mode != "scanning":
         return
@@ -620,6 +647,7 @@ def _check_sensors(sc: Scenario) -> None:
 
 def _check_consistency(sc: Scenario) -> None:
     """Checks that involve more than one key."""
+    _check_clocks(sc)
     _check_sensors(sc)
     src, pool = sc.source, sc.pool
     start = sc.vehicle.initial_state[:2]

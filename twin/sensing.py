@@ -1,9 +1,11 @@
 """The hand-off from the instruments to the vehicle's software, on the instruments' clocks.
 
 ``PoseSensing`` runs the overhead camera (ideal or rendered) and feeds the ESOs with each
-frame at its capture time; the controller reads the last measured pose carried to the present
-with the ESO's velocity, so a delivery latency costs no bias. ``ObstacleSensing`` runs the
-sonar (ideal or scanning) and feeds the Kalman tracks when a scan completes (PAPER.md Algorithm 1, step 7).
+frame at its capture time, integrated with the inputs that were applied over the frame
+interval; the controller reads the last measured pose carried to the present with the ESO's
+velocity (a constant-velocity prediction over the latency, and over missed frames).
+``ObstacleSensing`` runs the sonar (ideal or scanning) and feeds the Kalman tracks when a
+scan completes (PAPER.md Algorithm 1, step 7).
 
 Both keep the figures ``summary.json`` reports under ``sensors``. The truth enters here only
 for those figures (pose error, false tracks), never the estimates.
@@ -58,6 +60,7 @@ class PoseSensing:
         self.last_pose = np.full(3, np.nan)  # the last measured pose
         self.t_measured = 0.0  # its capture time
         self._truth_at: dict[float, np.ndarray] = {}
+        self._inputs: list[tuple[float, tuple[float, float]]] = [(0.0, (0.0, 0.0))]  # (since, input)
         self._errors: list[np.ndarray] = []
 
     def capture(self, t: float, truth: np.ndarray) -> None:
@@ -65,13 +68,32 @@ class PoseSensing:
         self._truth_at[t] = truth[:3].copy()
         self.camera.capture(t)
 
-    def deliver(self, t: float, tau: np.ndarray) -> None:
-        """Feed the frames delivered by t (s) to the ESO; tau = the applied [f_u, f_r]."""
+    def note_input(self, t: float, tau: np.ndarray) -> None:
+        """The applied [f_u N, f_r N m] changed at time t (s). Frames arrive late; the ESO is
+        integrated over each frame interval with the inputs that were applied then."""
+        self._inputs.append((float(t), (float(tau[0]), float(tau[1]))))
+
+    def _segments(self, a: float, b: float) -> list[tuple[float, float, float]]:
+        """(f_u, f_r, duration) pieces of the applied input over [a, b] (s); forgets older inputs."""
+        ins = self._inputs
+        while len(ins) > 1 and ins[1][0] <= a:
+            ins.pop(0)
+        out = []
+        for i, (t0, (f_u, f_r)) in enumerate(ins):
+            t1 = ins[i + 1][0] if i + 1 < len(ins) else math.inf
+            lo, hi = max(a, t0), min(b, t1)
+            if hi > lo:
+                out.append((f_u, f_r, hi - lo))
+        return out
+
+    def deliver(self, t: float) -> None:
+        """Feed the frames delivered by t (s) to the ESO."""
         for m in self.camera.deliver(t):
             truth = self._truth_at.pop(m.t_capture)
             if m.pose is None:
                 if self.initialised:
-                    self.eso.coast(tau[0], tau[1], m.t_capture - self.t_eso)
+                    for f_u, f_r, d in self._segments(self.t_eso, m.t_capture):
+                        self.eso.coast(f_u, f_r, d)
                     self.t_eso = m.t_capture
                 continue
             e = m.pose - truth
@@ -83,7 +105,7 @@ class PoseSensing:
                 self.eso.reset(*m.pose)
                 self.initialised = True
             elif m.t_capture > self.t_eso:
-                self.eso.update(*m.pose, tau[0], tau[1], m.t_capture - self.t_eso)
+                self.eso.update_segments(*m.pose, self._segments(self.t_eso, m.t_capture))
             self.t_eso = m.t_capture
 
     def state_now(self, t: float) -> tuple[np.ndarray, np.ndarray]:
