@@ -59,6 +59,25 @@ def current_kinematics(model: mujoco.MjModel, data: mujoco.MjData, scratch: mujo
     return scratch
 
 
+def overhead_scene(
+    renderer: mujoco.Renderer,
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    scratch: mujoco.MjData,
+    camera: int | str = CAMERA_NAME,
+) -> None:
+    """Load ``renderer``'s scene with the overhead camera's view of ``data``'s current state.
+
+    A diffusely lit indoor pool seen from above: no shadow map (50 ms a frame on the CPU
+    renderer for a shadow 1 m below the marker), no reflections, no sky.
+    """
+    renderer.update_scene(current_kinematics(model, data, scratch), camera=camera)
+    flags = renderer.scene.flags
+    flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+    flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+    flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
+
+
 def marker_pattern(marker_id: int = MARKER_ID) -> np.ndarray:
     """The marker's cells as OpenCV draws them: (6, 6) bool, True = black, row 0 = top."""
     d = cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY)
@@ -67,9 +86,9 @@ def marker_pattern(marker_id: int = MARKER_ID) -> np.ndarray:
 
 @dataclass(frozen=True)
 class CameraParams:
-    """The overhead camera's settings (``[sensors.camera]`` with mode = "rendered")."""
+    """The overhead camera's settings (``[sensors.camera]`` with mode = "rendered"). The frame
+    clock is the caller's: it calls ``capture`` when a frame is due."""
 
-    rate_hz: float = 10.0  # frame rate (Hz)
     width: int = 1280  # image width (px); the model's offscreen buffer bounds it
     height: int = 960  # image height (px)
     latency_s: float = 0.05  # capture to delivery (s): exposure, read-out, link, detection
@@ -139,13 +158,7 @@ class OverheadCamera:
 
     def _render(self, renderer: mujoco.Renderer, window: tuple[int, int, int, int] | None) -> np.ndarray:
         """Render the camera; ``window`` = (col0, row0, cols, rows) of the full image, or None."""
-        renderer.update_scene(current_kinematics(self.model, self.data, self._scratch), camera=self._cam_id)
-        flags = renderer.scene.flags
-        # A diffusely lit indoor pool seen from above: no shadow map (50 ms a frame on the CPU
-        # renderer for a shadow 1 m below the marker), no reflections, no sky.
-        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-        flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
+        overhead_scene(renderer, self.model, self.data, self._scratch, self._cam_id)
         if window is not None:
             c0, r0, cols, rows = window
             h, w = self.params.height, self.params.width

@@ -27,7 +27,7 @@ from controllers.nmpc import Nmpc, NmpcConfig
 from controllers.tracking import ObstacleTracker, TrackingConfig
 from twin.metrics import SafetyMonitor, stats
 from twin.scenario import Scenario
-from twin.sensing import SONAR_SITE_OFFSET_M, ObstacleSensing, PoseSensing
+from twin.sensing import ObstacleSensing, PoseSensing
 from twin.sim import Twin
 
 if TYPE_CHECKING:  # rerun is imported only when a run records
@@ -213,7 +213,7 @@ class ClosedLoop:
                 tw.model, np.array([self.path.point(q)[:2] for q in s_dense]), tw.world.vehicle_depth_m
             )
             self.obstacles.on_ping = lambda ping, p: recorder.ping(
-                ping.angle_rad, ping.ranges_m, p, SONAR_SITE_OFFSET_M
+                ping.angle_rad, ping.ranges_m, p, self.obstacles.sonar_offset_m
             )
         wall0 = time.perf_counter()
         next_progress = 1.0
@@ -295,7 +295,7 @@ class ClosedLoop:
                 rows.append(row)
                 if recorder is not None:
                     x_pred = res.x_pred if res is not None else None
-                    recorder.control(dict(zip(columns, row, strict=True)), tw.data.qpos, x_pred, pred, radii)
+                    recorder.control(dict(zip(columns, row, strict=True)), tw.data, x_pred, pred, radii)
                 if self.path.reached_end(truth[0], truth[1], s_true, sc.path.goal_tolerance_m):
                     reached = True
                     break

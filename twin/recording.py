@@ -33,14 +33,14 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from sensors.camera import current_kinematics
+from sensors.camera import current_kinematics, overhead_scene
 from twin.scenario import Scenario
+from twin.world import VEHICLE_PREFIX, WALL_NAMES
 
 APPLICATION_ID = "ubvms_twin"
 DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"  # where a plain `rerun` listens
 FLUSH_TIMEOUT_S = 30.0
 TIMELINE = "sim_time"
-HULL_HALF_SIZES = (0.475, 0.30, 0.22)  # the visual ellipsoid of models/ubvms/ubvms.xml (m)
 ARM_BODIES = ("arm_base", "upper_arm", "forearm", "wrist")
 CIRCLE_SEGMENTS = 48
 
@@ -150,29 +150,22 @@ class Recorder:
         self._vehicle_z = vehicle_z
         self._data = mujoco.MjData(model)
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        (lx, ly), (cx, cy), depth = sc.pool.size_m, sc.pool.center_m, sc.pool.depth_m
+        # The pool and the hull as the compiled model has them (twin/world.py sizes the pool).
+        floor = model.geom("floor")
         rec.log(
             "world/pool/floor",
-            rr.Boxes3D(
-                centers=[[cx, cy, -0.05]], half_sizes=[[lx / 2, ly / 2, 0.05]], colors=[(150, 190, 210)]
-            ),
+            rr.Boxes3D(centers=[floor.pos], half_sizes=[floor.size], colors=[(150, 190, 210)]),
             static=True,
         )
-        t, hz = 0.2, (depth + 0.2) / 2
+        walls = [model.geom(w) for w in WALL_NAMES]
         rec.log(
             "world/pool/walls",
             rr.Boxes3D(
-                centers=[
-                    [cx + lx / 2 + t / 2, cy, hz],
-                    [cx - lx / 2 - t / 2, cy, hz],
-                    [cx, cy + ly / 2 + t / 2, hz],
-                    [cx, cy - ly / 2 - t / 2, hz],
-                ],
-                half_sizes=[[t / 2, ly / 2 + t, hz]] * 2 + [[lx / 2 + t, t / 2, hz]] * 2,
-                colors=[(200, 215, 220)],
+                centers=[w.pos for w in walls], half_sizes=[w.size for w in walls], colors=[(200, 215, 220)]
             ),
             static=True,
         )
+        self._arm_ids = [model.body(VEHICLE_PREFIX + b).id for b in ARM_BODIES]
         z = vehicle_z
         rec.log(
             "world/path",
@@ -183,7 +176,11 @@ class Recorder:
         )
         rec.log(
             "world/vehicle/hull",
-            rr.Ellipsoids3D(half_sizes=[HULL_HALF_SIZES], colors=[(237, 140, 31)], fill_mode="solid"),
+            rr.Ellipsoids3D(
+                half_sizes=[model.geom(VEHICLE_PREFIX + "hull").size],
+                colors=[(237, 140, 31)],
+                fill_mode="solid",
+            ),
             static=True,
         )
         series = dict(SERIES)
@@ -228,7 +225,7 @@ class Recorder:
     def control(
         self,
         row: dict[str, float],
-        qpos: np.ndarray,
+        data: mujoco.MjData,
         x_pred: np.ndarray | None,
         obstacles_pred: np.ndarray,
         obstacle_radii: tuple[float, ...],
@@ -244,9 +241,8 @@ class Recorder:
                 rotation=rr.RotationAxisAngle(axis=[0, 0, 1], radians=row["psi"]),
             ),
         )
-        self._data.qpos[:] = qpos
-        mujoco.mj_kinematics(self._model, self._data)
-        links = np.array([self._data.xpos[self._model.body(f"ubvms/{b}").id] for b in ARM_BODIES])
+        now = current_kinematics(self._model, data, self._data)
+        links = now.xpos[self._arm_ids]
         rec.log("world/arm", rr.LineStrips3D([links], colors=[(160, 160, 170)], radii=[0.02]))
         if math.isfinite(row["x_meas"]):
             rec.log(
@@ -308,11 +304,8 @@ class Recorder:
             w = rc.camera_width
             h = round(w * 3 / 4)
             self._renderer = mujoco.Renderer(self._model, h, w)
-        r = self._renderer
-        r.update_scene(current_kinematics(self._model, data, self._data), camera="overhead")
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
-        rgb = r.render()
+        overhead_scene(self._renderer, self._model, data, self._data)
+        rgb = self._renderer.render()
         ok, jpeg = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, rc.jpeg_quality])
         if not ok:
             raise RuntimeError("JPEG encoding of a camera frame failed")

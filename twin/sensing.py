@@ -29,7 +29,7 @@ from twin.sim import Twin
 
 # A new track whose first detection is farther than this from every true obstacle is false.
 FALSE_TRACK_DISTANCE_M = 1.0
-SONAR_SITE_OFFSET_M = (0.36, 0.0)  # body frame, models/ubvms/ubvms.xml site "sonar"
+SONAR_SITE = "ubvms/sonar"
 
 
 class PoseSensing:
@@ -45,7 +45,6 @@ class PoseSensing:
             )
         else:
             params = CameraParams(
-                rate_hz=cfg.frame_rate_hz,
                 width=cfg.width,
                 height=cfg.height,
                 latency_s=cfg.delay_s,
@@ -155,6 +154,8 @@ class ObstacleSensing:
         self.on_ping: Callable[[Ping, tuple[float, float, float]], None] | None = None
         self.false_tracks = 0
         self.detections = 0
+        # The head in the body frame (x forward, y to port, m), as the vehicle's calibration knows it.
+        self.sonar_offset_m = tuple(float(v) for v in tw.model.site(SONAR_SITE).pos[:2])
         rng = component_rng(seed, "sensors/sonar")
         if cfg.mode == "ideal":
             self.sonar: IdealSonar | ScanningSonar = IdealSonar(cfg.noise_std_m, cfg.max_range_m, rng)
@@ -162,11 +163,11 @@ class ObstacleSensing:
             self._n_scan = max(1, round(self.scan_period_s / sc.physics.timestep_s))
         else:
             params = cfg.device()
-            self.sonar = ScanningSonar(tw.model, tw.data, params, rng)
+            self.sonar = ScanningSonar(tw.model, tw.data, params, rng, site=SONAR_SITE)
             self.detector = SonarDetector(
                 sc.pool.center_m,
                 sc.pool.size_m,
-                sonar_offset_m=SONAR_SITE_OFFSET_M,
+                sonar_offset_m=self.sonar_offset_m,
                 wall_margin_m=cfg.wall_margin_m,
                 cluster_eps_m=cfg.cluster_eps_m,
                 min_returns=cfg.min_returns,
