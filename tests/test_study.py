@@ -1,0 +1,396 @@
+"""Studies (twin/study.py): a tiny real study run locally and on a local Ray, killed and
+resumed, a failing run, the report recomputed from results.csv, bad study files."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import ROOT, run_twin
+from scipy.stats import binomtest
+
+from twin.scenario import ScenarioError
+from twin.study import TIMING_COLUMNS, load_study, read_results, run_study
+
+STUDIES = sorted((ROOT / "scenarios" / "studies").glob("*.toml"))
+SCENARIO = (ROOT / "scenarios" / "paper_curve_1obs.toml").as_posix()
+
+# 2 x 2 grid x 2 seeds on a shortened scenario with the ideal sensors: 8 runs of 14 s.
+TINY = f"""
+[study]
+name = "tiny"
+description = "2 x 2 grid, 2 seeds, 14 s runs"
+scenarios = ["{SCENARIO}"]
+seeds = 2
+
+[fixed]
+sensors.camera.mode = "ideal"
+sensors.sonar.mode = "ideal"
+scenario.duration_s = 14.0
+
+[grid]
+controller.use_prior = [true, false]
+controller.qu = [[0.1, 0.1], [1.0, 1.0]]
+"""
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def _comparable(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    """results.csv rows sorted by run id, without the wall-clock columns."""
+    out = [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+    return sorted(out, key=lambda r: r["run_id"])
+
+
+@pytest.fixture(scope="module")
+def tiny_local(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    base = tmp_path_factory.mktemp("tiny_local")
+    study = _write(base / "tiny.toml", TINY)
+    res = run_twin("study", str(study), "--out", str(base / "out"), "--workers", "2", timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert "8 runs, 0 already done, 8 run now, 0 failed" in res.stdout
+    return base / "out"
+
+
+def test_a_study_writes_one_row_per_run_with_every_summary_field(tiny_local: Path) -> None:
+    rows = read_results(tiny_local / "results.csv")
+    assert len(rows) == 8 and len({r["run_id"] for r in rows}) == 8
+    assert {r["seed"] for r in rows} == {"1000", "1001"}  # study seeds start at 1000
+    assert {(r["controller.use_prior"], r["controller.qu"]) for r in rows} == {
+        ("true", "[0.1, 0.1]"), ("true", "[1.0, 1.0]"), ("false", "[0.1, 0.1]"), ("false", "[1.0, 1.0]"),
+    }  # fmt: skip
+    for r in rows:
+        assert r["status"] == "ok" and r["error"] == ""
+        summary = json.loads((tiny_local / "runs" / r["run_id"] / "summary.json").read_text())
+        # Every summary field flattened, same values.
+        assert float(r["cross_track_m.mean"]) == summary["cross_track_m"]["mean"]
+        assert int(r["sensors.sonar.scans"]) == summary["sensors"]["sonar"]["scans"]
+        assert float(r["sim_s"]) == pytest.approx(14.0, abs=0.01)
+        assert (tiny_local / "runs" / r["run_id"] / "timeseries.csv").is_file()
+        assert not (tiny_local / "runs" / r["run_id"] / "recording.rrd").exists()  # off in studies
+    # A heavier input weight is a different run; another seed is a different run.
+    by = {(r["controller.qu"], r["seed"], r["controller.use_prior"]): r for r in rows}
+    assert (
+        by[("[0.1, 0.1]", "1000", "true")]["travelled_m"] != by[("[1.0, 1.0]", "1000", "true")]["travelled_m"]
+    )
+    assert (
+        by[("[0.1, 0.1]", "1000", "true")]["travelled_m"] != by[("[0.1, 0.1]", "1001", "true")]["travelled_m"]
+    )
+
+
+def test_the_report_is_recomputed_from_results_csv(tiny_local: Path) -> None:
+    """Each cell's figures in cells.csv and report.md, recomputed here from results.csv with
+    independent code (scipy's Wilson interval, numpy's statistics)."""
+    rows = read_results(tiny_local / "results.csv")
+    cells = list(csv.DictReader(open(tiny_local / "cells.csv", encoding="utf-8")))
+    assert len(cells) == 4
+    report = (tiny_local / "report.md").read_text()
+    table = [line for line in report.splitlines() if line.startswith("| paper_curve_1obs |")]
+    assert len(table) == 4
+    for cell, line in zip(cells, table, strict=True):
+        members = [
+            r
+            for r in rows
+            if r["controller.use_prior"] == cell["controller.use_prior"]
+            and r["controller.qu"] == cell["controller.qu"]
+        ]
+        assert len(members) == int(cell["runs"]) == 2
+        k = sum(r["success"] == "true" for r in members)
+        ci = binomtest(k, len(members)).proportion_ci(method="wilson")
+        assert float(cell["success_lo"]) == pytest.approx(ci.low, abs=1e-12)
+        assert float(cell["success_hi"]) == pytest.approx(ci.high, abs=1e-12)
+        clear = np.array([float(r["clearance_m"]) for r in members])
+        assert float(cell["clearance_mean"]) == pytest.approx(clear.mean(), abs=1e-12)
+        assert float(cell["clearance_std"]) == pytest.approx(clear.std(ddof=1), abs=1e-12)
+        assert float(cell["clearance_min"]) == pytest.approx(clear.min(), abs=1e-12)
+        assert float(cell["clearance_p5"]) == pytest.approx(np.percentile(clear, 5), abs=1e-12)
+        travelled = np.mean([float(r["travelled_m"]) for r in members])
+        assert float(cell["travelled_mean"]) == pytest.approx(travelled, abs=1e-12)
+        # The markdown row shows the same numbers, rounded.
+        cols = [c.strip() for c in line.strip("|").split("|")]
+        assert cols[4] == f"{k}/2 ({100 * k / 2:.0f} %)"
+        assert cols[5] == f"{100 * ci.low:.0f} %-{100 * ci.high:.0f} %"
+        assert cols[6] == f"{clear.mean():.3f}" and cols[8] == f"{clear.min():.3f}"
+        assert cols[10] == f"{travelled:.2f}"
+    for png in ("success.png", "clearance.png"):
+        assert (tiny_local / "figures" / png).stat().st_size > 10_000
+        assert f"figures/{png}" in report
+
+
+def test_a_local_ray_gives_the_same_results(tiny_local: Path, tmp_path: Path) -> None:
+    """The same study through `--ray` (a local Ray started by the study, two CPUs) gives the
+    same results.csv as the local pool, row order and wall-clock columns aside."""
+    study = _write(tmp_path / "tiny.toml", TINY)
+    res = run_twin(
+        "study", str(study), "--out", str(tmp_path / "out"), "--ray", "--workers", "2", timeout=600
+    )
+    assert res.returncode == 0, res.stderr
+    ray_rows = _comparable(read_results(tmp_path / "out" / "results.csv"))
+    local_rows = _comparable(read_results(tiny_local / "results.csv"))
+    assert ray_rows == local_rows
+
+
+def test_ray_in_process_with_an_existing_local_instance(tiny_local: Path, tmp_path: Path) -> None:
+    """ray.init(num_cpus=2) first, then the study joins that instance (the test's own Ray)."""
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        study = load_study(_write(tmp_path / "tiny.toml", TINY), seeds=1)
+        outcome = run_study(study, tmp_path / "out", ray_address=None)
+    finally:
+        ray.shutdown()
+    assert (outcome.total, outcome.ran, outcome.failed, outcome.lost) == (4, 4, 0, 0)
+    got = _comparable(read_results(tmp_path / "out" / "results.csv"))
+    want = [r for r in _comparable(read_results(tiny_local / "results.csv")) if r["seed"] == "1000"]
+    assert got == want
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except OSError:
+        return []
+    return [int(c) for c in text.split()]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split()[2]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def test_a_killed_study_resumes_with_nothing_lost_and_nothing_twice(tiny_local: Path, tmp_path: Path) -> None:
+    """SIGKILL the `twin study` process once some runs are stored; its workers exit on their own;
+    the same command then runs only what is missing, and results.csv equals the uninterrupted
+    study's, with no duplicated row."""
+    study = _write(tmp_path / "tiny.toml", TINY)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "twin.cli", "study", str(study), "--out", str(out), "--workers", "2"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while len(list(out.glob("runs/*/summary.json"))) < 2:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    workers = _children(proc.pid)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_before = {p.parent.name: p.stat().st_mtime_ns for p in out.glob("runs/*/summary.json")}
+    assert 2 <= len(done_before) < 8, "the kill came too late to test a resume"
+    # The workers notice their driver is gone and exit (no orphan goes on computing).
+    deadline = time.monotonic() + 10
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers)
+
+    res = run_twin("study", str(study), "--out", str(out), "--workers", "2", timeout=600)
+    assert res.returncode == 0, res.stderr
+    m = re.search(r"8 runs, (\d+) already done, (\d+) run now, 0 failed", res.stdout)
+    assert m, res.stdout
+    # Runs stored before the kill are not run again (their files are untouched).
+    assert int(m.group(1)) >= len(done_before) and int(m.group(1)) + int(m.group(2)) == 8
+    for rid, mtime in done_before.items():
+        assert (out / "runs" / rid / "summary.json").stat().st_mtime_ns == mtime
+    rows = read_results(out / "results.csv")
+    assert len(rows) == 8 and len({r["run_id"] for r in rows}) == 8
+    assert _comparable(rows) == _comparable(read_results(tiny_local / "results.csv"))
+    assert not list(out.rglob(".*"))  # no temporary file left
+    # Started again when complete: nothing to run.
+    res = run_twin("study", str(study), "--out", str(out), timeout=120)
+    assert res.returncode == 0 and "8 already done, 0 run now" in res.stdout
+
+
+def test_a_run_that_raises_is_a_failed_row_not_the_end_of_the_study(tmp_path: Path) -> None:
+    """One base scenario becomes unreadable after the study was checked (a file changed under a
+    running study): its runs are failed rows with a one-line error; the other scenario's runs
+    complete, and the report counts the failures."""
+    good = tmp_path / "good.toml"
+    bad = tmp_path / "bad.toml"
+    text = (ROOT / "scenarios" / "paper_curve_1obs.toml").read_text()
+    _write(good, text)
+    _write(bad, text.replace('name = "paper_curve_1obs"', 'name = "doomed"'))
+    study_file = _write(
+        tmp_path / "s.toml",
+        TINY.replace(f'["{SCENARIO}"]', '["good.toml", "bad.toml"]').replace(
+            "controller.qu = [[0.1, 0.1], [1.0, 1.0]]\n", ""
+        ),
+    )
+    study = load_study(study_file, seeds=1)
+    bad.write_text("this is not TOML [", encoding="utf-8")
+    outcome = run_study(study, tmp_path / "out", workers=2)
+    assert (outcome.total, outcome.ran, outcome.failed) == (4, 4, 2)
+    rows = read_results(tmp_path / "out" / "results.csv")
+    failed = [r for r in rows if r["status"] == "failed"]
+    assert len(rows) == 4 and {r["scenario"] for r in failed} == {"doomed"} and len(failed) == 2
+    for r in failed:
+        assert "not valid TOML" in r["error"] and "\n" not in r["error"]
+        assert r["success"] == ""
+    assert all(r["status"] == "ok" and r["success"] in ("true", "false") for r in rows if r not in failed)
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert "## Runs that raised" in report and report.count("not valid TOML") == 2
+
+
+def test_the_shipped_studies_load_with_their_sizes() -> None:
+    names = {p.stem for p in STUDIES}
+    assert {"table2", "scan_period", "sensor_realism", "eso_ablation"} <= names
+    sizes = {p.stem: load_study(p) for p in STUDIES}
+    t2 = sizes["table2"]
+    assert len(t2.jobs()) == 3 * 2 * 50 and min(t2.seeds) >= 1000
+    assert len(t2.references) == 6
+    sp = sizes["scan_period"]
+    periods = dict(sp.grid)["sensors.sonar.scan_period_s"]
+    assert len(periods) >= 6 and min(periods) <= 1.0 and max(periods) >= 12.0 and len(sp.seeds) >= 20
+    assert dict(sp.fixed)["sensors.camera.mode"] == "ideal"
+    sr = sizes["sensor_realism"]
+    assert len(sr.jobs()) == 3 * 2 * 2 * 2 * len(sr.seeds) and len(sr.seeds) >= 20
+    assert all(min(s.seeds) >= 1000 for s in sizes.values())
+    # --seeds N takes the first N.
+    assert load_study(STUDIES[0], seeds=2).seeds == load_study(STUDIES[0]).seeds[:2]
+
+
+HEAD = '[study]\nname = "x"\nscenarios = ["{s}"]\nseeds = 2\n'
+BAD_STUDIES = [
+    ("not toml [", "not valid TOML"),
+    (HEAD + "bogus = 1\n", "study.bogus"),
+    ('[study]\nname = "x"\nscenarios = []\nseeds = 2\n', "study.scenarios"),
+    ('[study]\nname = "x"\nscenarios = ["missing.toml"]\nseeds = 2\n', "no such scenario file"),
+    ('[study]\nname = "x"\nscenarios = ["{s}"]\nseeds = 0\n', "study.seeds = 0"),
+    ('[study]\nname = "x"\nscenarios = ["{s}"]\nseeds = [1, 1]\n', "distinct"),
+    ('[study]\nname = "../x"\nscenarios = ["{s}"]\nseeds = 2\n', "study.name"),
+    (HEAD + "[grid]\ncontroller.k = 3\n", "grid.controller.k"),
+    (HEAD + "[grid]\ncontroller.k = []\n", "non-empty"),
+    (
+        HEAD + "[grid]\nsensors.sonar.scan_period_s = [2, -1]\n",
+        "sensors.sonar.scan_period_s = -1",
+    ),
+    (
+        HEAD + "[fixed]\ncontroller.bogus = 1\n",
+        "controller.bogus",
+    ),
+    (
+        HEAD + "[fixed]\ncontroller.k = 1.0\n[grid]\ncontroller.k = [1.0, 2.0]\n",
+        "also in [fixed]",
+    ),
+    (HEAD + '[report]\nx = "controller.k"\n', "report.x"),
+    (HEAD + "[surprise]\n", "unknown key"),
+]
+
+
+@pytest.mark.parametrize(("text", "needle"), BAD_STUDIES)
+def test_bad_study_files_exit_2_with_one_line_and_write_nothing(
+    tmp_path: Path, text: str, needle: str
+) -> None:
+    study = _write(tmp_path / "bad.toml", text.replace("{s}", SCENARIO))
+    out = tmp_path / "out"
+    res = run_twin("study", str(study), "--out", str(out))
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "bad.toml" in lines[0], res.stderr
+    assert not out.exists()
+
+
+def test_bad_arguments_and_a_foreign_directory(tmp_path: Path, tiny_local: Path) -> None:
+    study = _write(tmp_path / "tiny.toml", TINY)
+    for args, needle in (
+        (("--workers", "0"), "--workers 0"),
+        (("--seeds", "0"), "--seeds 0"),
+        (("--seeds", "x"), "invalid int"),
+    ):
+        res = run_twin("study", str(study), "--out", str(tmp_path / "o"), *args)
+        assert res.returncode == 2 and needle in res.stderr and len(res.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / "o").exists()
+    # The same DIR with a different study file: refused, nothing touched.
+    other = _write(tmp_path / "other.toml", TINY.replace("controller.use_prior = [true, false]", ""))
+    before = (tiny_local / "results.csv").read_bytes()
+    res = run_twin("study", str(other), "--out", str(tiny_local))
+    assert res.returncode == 2 and "different study" in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+    assert (tiny_local / "results.csv").read_bytes() == before
+    # A directory that holds something else is not taken over.
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "notes.txt").write_text("mine")
+    res = run_twin("study", str(study), "--out", str(tmp_path / "busy"))
+    assert res.returncode == 2 and "not empty" in res.stderr
+
+
+def test_ray_missing_says_how_to_install_it(tmp_path: Path) -> None:
+    """Without Ray, --ray exits 2 with one line saying how to install it. Ray's absence is made
+    with a package directory that shadows it and fails to import, as a missing one does."""
+    shadow = tmp_path / "shadow" / "ray"
+    shadow.mkdir(parents=True)
+    (shadow / "__init__.py").write_text("raise ImportError(\"No module named 'ray'\")\n")
+    study = _write(tmp_path / "tiny.toml", TINY)
+    env = {**os.environ, "PYTHONPATH": str(tmp_path / "shadow")}
+    res = subprocess.run(
+        [sys.executable, "-m", "twin.cli", "study", str(study), "--out", str(tmp_path / "o"), "--ray"],
+        capture_output=True, text=True, cwd=ROOT, env=env, timeout=120,
+    )  # fmt: skip
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.strip().splitlines() == [
+        "twin: --ray: Ray is not installed; install it with: pip install -e '.[cluster]'"
+    ]
+    assert not (tmp_path / "o").exists()
+
+
+def test_progress_bar_on_a_terminal_only(tmp_path: Path, tiny_local: Path) -> None:
+    """tqdm's bar over runs on a terminal (here a pseudo-terminal); nothing of it when piped."""
+    import pty
+
+    study = _write(tmp_path / "tiny.toml", TINY)
+    out = tmp_path / "out"
+    # Piped: the first invocation runs one seed; no bar on stderr.
+    res = run_twin("study", str(study), "--out", str(out), "--seeds", "1", timeout=300)
+    assert res.returncode == 0 and "\r" not in res.stderr and "run/s" not in res.stderr, res.stderr
+    # On a terminal: the remaining runs with a bar counting done / total from what is done.
+    master, slave = pty.openpty()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "twin.cli", "study", str(study), "--out", str(out)],
+        cwd=ROOT, stdin=slave, stdout=subprocess.PIPE, stderr=slave, text=True,
+    )  # fmt: skip
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            data = os.read(master, 4096)
+        except OSError:
+            break
+        if not data:
+            break
+        chunks.append(data)
+    proc.wait(timeout=300)
+    os.close(master)
+    screen = b"".join(chunks).decode(errors="replace")
+    assert proc.returncode == 0
+    assert "tiny:" in screen and "4/8" in screen and "8/8" in screen and "failed=0" in screen, screen
+
+
+def test_wilson_interval_edges() -> None:
+    from twin.study_report import wilson
+
+    assert all(math.isnan(v) for v in wilson(0, 0))  # no runs, no interval
+    for k, n in ((0, 10), (10, 10), (3, 7), (49, 50)):
+        lo, hi = wilson(k, n)
+        ci = binomtest(k, n).proportion_ci(method="wilson")
+        assert math.isclose(lo, ci.low, abs_tol=1e-12) and math.isclose(hi, ci.high, abs_tol=1e-12)
+
+
+def test_study_errors_name_the_study_file(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match=r"s\.toml: study\.seeds = -2: must be >= 1"):
+        load_study(
+            _write(tmp_path / "s.toml", f'[study]\nname = "x"\nscenarios = ["{SCENARIO}"]\nseeds = -2\n')
+        )

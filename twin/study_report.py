@@ -1,0 +1,326 @@
+"""A study's report: per grid cell statistics with 95 % Wilson intervals, a comparison with
+published figures, and matplotlib figures (``DIR/report.md``, ``DIR/cells.csv``,
+``DIR/figures/*.png``). Everything here is computed from the rows of ``results.csv``."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from twin.outputs import write_atomic
+
+if TYPE_CHECKING:
+    from twin.study import Study
+
+Z95 = 1.959963984540054  # the two-sided 95 % normal quantile
+
+
+def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (``(nan, nan)`` for n = 0)."""
+    if n == 0:
+        return math.nan, math.nan
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _num(v: Any) -> float:
+    """A results value as a float (missing, empty or null -> nan)."""
+    if v is None or v == "":
+        return math.nan
+    if isinstance(v, str):
+        if v in ("true", "false"):
+            return float(v == "true")
+        return float(v)
+    return float(v)
+
+
+def _truth(v: Any) -> bool:
+    return v is True or v == "true" or v == "True"
+
+
+def cell_stats(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """The report's figures of one cell from its rows (rows of results.csv, as read or as built)."""
+    ok = [r for r in rows if r.get("status") == "ok"]
+    n = len(ok)
+    succ = sum(_truth(r.get("success")) for r in ok)
+    lo, hi = wilson(succ, n)
+    clear = np.array([_num(r.get("clearance_m")) for r in ok], dtype=float)
+    clear = clear[np.isfinite(clear)]
+
+    def mean(key: str) -> float:
+        vals = np.array([_num(r.get(key)) for r in ok], dtype=float)
+        vals = vals[np.isfinite(vals)]
+        return float(vals.mean()) if vals.size else math.nan
+
+    nmpc = np.array([_num(r.get("nmpc_ms.median")) for r in ok], dtype=float)
+    nmpc = nmpc[np.isfinite(nmpc)]
+    return {
+        "runs": n,
+        "failed": len(rows) - n,
+        "successes": succ,
+        "success_rate": succ / n if n else math.nan,
+        "success_lo": lo,
+        "success_hi": hi,
+        "clearance_mean": float(clear.mean()) if clear.size else math.nan,
+        "clearance_std": float(clear.std(ddof=1)) if clear.size > 1 else math.nan,
+        "clearance_min": float(clear.min()) if clear.size else math.nan,
+        "clearance_p5": float(np.percentile(clear, 5)) if clear.size else math.nan,
+        "travelled_mean": mean("travelled_m"),
+        "cross_track_mean": mean("cross_track_m.mean"),
+        "collisions_mean": mean("collisions"),
+        "collision_runs": sum(_num(r.get("collisions")) > 0 for r in ok),
+        "reached_goal": sum(_truth(r.get("reached_goal")) for r in ok),
+        "nmpc_median_ms": float(np.median(nmpc)) if nmpc.size else math.nan,
+        "nmpc_failures": int(np.nansum([_num(r.get("nmpc_failures")) for r in ok])) if ok else 0,
+    }
+
+
+STAT_COLUMNS = (
+    "runs", "failed", "successes", "success_rate", "success_lo", "success_hi", "clearance_mean",
+    "clearance_std", "clearance_min", "clearance_p5", "travelled_mean", "cross_track_mean",
+    "collisions_mean", "collision_runs", "reached_goal", "nmpc_median_ms", "nmpc_failures",
+)  # fmt: skip
+
+
+def _key_value(v: Any) -> str:
+    """A grid value as results.csv writes it (the key that groups rows into cells)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, (list, dict)):
+        return json.dumps(v)
+    return str(v)
+
+
+def group_cells(study: Study, rows: list[dict[str, Any]]) -> list[tuple[str, tuple, list[dict]]]:
+    """Rows grouped into (scenario, cell, rows), in the study's order (empty cells are left out)."""
+    keys = study.grid_keys
+    out = []
+    for name in study.scenario_names:
+        for cell in study.cells():
+            want = [_key_value(v) for _, v in cell]
+            members = [r for r in rows if r["scenario"] == name and [_key_value(r[k]) for k in keys] == want]
+            if members:
+                out.append((name, cell, members))
+    return out
+
+
+def _f(v: float, digits: int = 3) -> str:
+    return "n/a" if not math.isfinite(v) else f"{v:.{digits}f}"
+
+
+def _pct(v: float) -> str:
+    return "n/a" if not math.isfinite(v) else f"{100 * v:.0f} %"
+
+
+def _cell_label(cell: tuple, short: bool = True) -> str:
+    return ", ".join(f"{k.rsplit('.', 1)[-1] if short else k}={_key_value(v)}" for k, v in cell) or "-"
+
+
+def write_report(study: Study, out: Path, rows: list[dict[str, Any]]) -> None:
+    """Write ``report.md``, ``cells.csv`` and the figures from the results rows."""
+    groups = group_cells(study, rows)
+    stats = [(name, cell, cell_stats(members)) for name, cell, members in groups]
+    keys = study.grid_keys
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["scenario", *keys, *STAT_COLUMNS])
+    for name, cell, st in stats:
+        w.writerow([name, *(_key_value(v) for _, v in cell), *(repr(float(st[c])) for c in STAT_COLUMNS)])
+    write_atomic(out / "cells.csv", buf.getvalue())
+
+    figures = _figures(study, out, stats)
+    total = len(study.jobs())
+    done = sum(s["runs"] + s["failed"] for _, _, s in stats)
+    lines = [
+        f"# Study `{study.name}`",
+        "",
+        study.description.strip() or "",
+        "",
+        f"Study file: `{study.source}`. Scenarios: {', '.join(study.scenario_names)}. "
+        f"Seeds: {len(study.seeds)} ({_seed_text(study.seeds)}). Runs: {done} of {total} done.",
+        "",
+    ]
+    if study.fixed:
+        lines += ["Fixed: " + ", ".join(f"`{k} = {_key_value(v)}`" for k, v in study.fixed) + ".", ""]
+    lines += [
+        "Success: the goal reached with no safety violation; the interval is the 95 % Wilson score "
+        "interval. Clearance: the run's minimum of centre distance minus both radii (m); mean, "
+        "standard deviation, minimum and 5th percentile over the cell's runs. Travelled, "
+        "cross-track (the run's mean) and collisions (safety-violation episodes): means per run. "
+        "NMPC: the median of the runs' median solve times (this machine's wall clock).",
+        "",
+        "| scenario | " + " | ".join(k.rsplit(".", 1)[-1] for k in keys) + (" | " if keys else "")
+        + "runs | success | 95 % CI | clearance mean | sd | min | p5 | travelled (m) | cross-track (m) "
+        "| collisions | NMPC (ms) | failed |",
+        "|---|" + "---|" * len(keys) + "---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for name, cell, st in stats:
+        lines.append(
+            f"| {name} | "
+            + " | ".join(_key_value(v) for _, v in cell)
+            + (" | " if keys else "")
+            + f"{st['runs']} | {st['successes']}/{st['runs']} ({_pct(st['success_rate'])}) | "
+            f"{_pct(st['success_lo'])}-{_pct(st['success_hi'])} | {_f(st['clearance_mean'])} | "
+            f"{_f(st['clearance_std'])} | {_f(st['clearance_min'])} | {_f(st['clearance_p5'])} | "
+            f"{_f(st['travelled_mean'], 2)} | {_f(st['cross_track_mean'])} | "
+            f"{_f(st['collisions_mean'], 2)} | "
+            f"{_f(st['nmpc_median_ms'], 1)} | {st['failed']} |"
+        )
+    if study.references:
+        lines += ["", f"## Against {study.reference_label}", ""]
+        lines += [
+            "| scenario | cell | success: theirs | ours (95 % CI) | clearance mean: theirs | ours | "
+            "travelled: theirs | ours |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for ref in study.references:
+            match = [
+                (n, c, s)
+                for n, c, s in stats
+                if n == ref.scenario and all(_key_value(dict(c)[k]) == _key_value(v) for k, v in ref.where)
+            ]
+            st = match[0][2] if len(match) == 1 else None
+            rv = ref.values
+            ours_s = (
+                f"{_pct(st['success_rate'])} ({_pct(st['success_lo'])}-{_pct(st['success_hi'])})"
+                if st
+                else "n/a"
+            )
+            lines.append(
+                f"| {ref.scenario} | {_cell_label(ref.where)} | {_pct(rv.get('success_rate', math.nan))} | "
+                f"{ours_s} | {_f(rv.get('clearance_m', math.nan))} | "
+                f"{_f(st['clearance_mean']) if st else 'n/a'} | {_f(rv.get('travelled_m', math.nan), 2)} | "
+                f"{_f(st['travelled_mean'], 2) if st else 'n/a'} |"
+            )
+    failed = [r for r in rows if r.get("status") == "failed"]
+    if failed:
+        lines += ["", "## Runs that raised", ""]
+        lines += [f"- `{r['run_id']}`: {r.get('error', '')}" for r in failed[:50]]
+        if len(failed) > 50:
+            lines.append(f"- ... and {len(failed) - 50} more (results.csv)")
+    if figures:
+        lines += ["", "## Figures", ""]
+        lines += [f"![{p.stem}](figures/{p.name})" for p in figures]
+    write_atomic(out / "report.md", "\n".join(lines) + "\n")
+
+
+def _seed_text(seeds: tuple[int, ...]) -> str:
+    if seeds == tuple(range(seeds[0], seeds[0] + len(seeds))):
+        return f"{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else str(seeds[0])
+    return ", ".join(map(str, seeds[:10])) + (" ..." if len(seeds) > 10 else "")
+
+
+def _figures(study: Study, out: Path, stats: list[tuple[str, tuple, dict]]) -> list[Path]:
+    """success.png and clearance.png: against the ``[report] x`` key, one curve per scenario and
+    other grid values; without it, one bar per cell."""
+    if not stats:
+        return []
+    from matplotlib.figure import Figure
+
+    fig_dir = out / "figures"
+    fig_dir.mkdir(exist_ok=True)
+    written = []
+    x_key = study.x_key
+    if x_key is not None:
+        curves: dict[str, list[tuple[float, dict]]] = {}
+        for name, cell, st in stats:
+            rest = tuple((k, v) for k, v in cell if k != x_key)
+            label = name + (f" ({_cell_label(rest)})" if rest else "")
+            curves.setdefault(label, []).append((float(dict(cell)[x_key]), st))
+        specs = [
+            ("success", "success rate (95 % Wilson interval)"),
+            ("clearance", "clearance (m): mean +- sd, minimum dotted"),
+        ]
+        for what, ylabel in specs:
+            fig = Figure(figsize=(8.5, 5.0), dpi=120)
+            ax = fig.add_subplot()
+            for i, (label, pts) in enumerate(sorted(curves.items())):
+                pts.sort(key=lambda p: p[0])
+                xs = np.array([p[0] for p in pts])
+                colour = f"C{i % 10}"
+                style = "-" if "use_prior=true" in label or "use_prior" not in label else "--"
+                if what == "success":
+                    ys = np.array([p[1]["success_rate"] for p in pts])
+                    lo = ys - np.array([p[1]["success_lo"] for p in pts])
+                    hi = np.array([p[1]["success_hi"] for p in pts]) - ys
+                    ax.errorbar(
+                        xs, ys, yerr=[lo, hi], color=colour, ls=style, marker="o", capsize=3, label=label
+                    )
+                else:
+                    ys = np.array([p[1]["clearance_mean"] for p in pts])
+                    sd = np.nan_to_num(np.array([p[1]["clearance_std"] for p in pts]))
+                    ax.errorbar(xs, ys, yerr=sd, color=colour, ls=style, marker="o", capsize=3, label=label)
+                    ax.plot(xs, [p[1]["clearance_min"] for p in pts], color=colour, ls=":", lw=1)
+            if what == "success":
+                ax.set_ylim(-0.03, 1.03)
+            else:
+                ax.axhline(0.0, color="k", lw=0.8)
+            ax.set_xlabel(x_key)
+            ax.set_ylabel(ylabel)
+            ax.set_title(
+                f"{study.name}: {what} against {x_key.rsplit('.', 1)[-1]} ({len(study.seeds)} seeds a point)"
+            )
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="best")
+            fig.tight_layout()
+            path = fig_dir / f"{what}.png"
+            _save(fig, path)
+            written.append(path)
+        return written
+    labels = [f"{name} {_cell_label(cell)}" for name, cell, _ in stats]
+    ypos = np.arange(len(stats))
+    height = max(3.0, 0.35 * len(stats) + 1.5)
+    fig = Figure(figsize=(9.0, height), dpi=120)
+    ax = fig.add_subplot()
+    rates = np.array([s["success_rate"] for _, _, s in stats])
+    err = [
+        rates - np.array([s["success_lo"] for _, _, s in stats]),
+        np.array([s["success_hi"] for _, _, s in stats]) - rates,
+    ]
+    ax.barh(ypos, rates, xerr=err, capsize=3, color="C0", alpha=0.8)
+    ax.set_yticks(ypos, labels, fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlim(0, 1.05)
+    ax.set_xlabel("success rate (95 % Wilson interval)")
+    ax.set_title(f"{study.name}: success per cell ({len(study.seeds)} seeds)")
+    ax.grid(alpha=0.3, axis="x")
+    fig.tight_layout()
+    path = fig_dir / "success.png"
+    _save(fig, path)
+    written.append(path)
+    fig = Figure(figsize=(9.0, height), dpi=120)
+    ax = fig.add_subplot()
+    means = np.array([s["clearance_mean"] for _, _, s in stats])
+    sds = np.nan_to_num(np.array([s["clearance_std"] for _, _, s in stats]))
+    ax.barh(ypos, means, xerr=sds, capsize=3, color="C1", alpha=0.8)
+    ax.plot([s["clearance_min"] for _, _, s in stats], ypos, "k|", ms=10, label="minimum")
+    ax.axvline(0.0, color="k", lw=0.8)
+    ax.set_yticks(ypos, labels, fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlabel("clearance (m): mean +- sd, | minimum")
+    ax.set_title(f"{study.name}: clearance per cell")
+    ax.grid(alpha=0.3, axis="x")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = fig_dir / "clearance.png"
+    _save(fig, path)
+    written.append(path)
+    return written
+
+
+def _save(fig: Any, path: Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    write_atomic(path, buf.getvalue())
