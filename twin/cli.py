@@ -2,6 +2,8 @@
 
     twin run SCENARIO.toml [--out DIR] [--seed N] [--set key=value ...] [--no-record] [--connect [URL]]
     twin drive SCENARIO.toml [--seconds S] [--fins LEFT RIGHT] [--seed N] [--set key=value ...]
+    twin study STUDY.toml [--out DIR] [--workers N] [--seeds N] [--ray [ADDRESS]] [--record]
+    twin plot DIR
 
 ``run`` runs the paper's closed loop headless and writes DIR/summary.json,
 DIR/timeseries.csv and DIR/recording.rrd (Rerun; ``--no-record`` skips it,
@@ -13,7 +15,6 @@ run whatever its outcome, 2 bad input (one line), 1 internal error.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -22,6 +23,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from twin.outputs import summary_text, timeseries_text, write_atomic
 from twin.scenario import ScenarioError, load_scenario
 
 
@@ -59,28 +61,23 @@ def _cmd_drive(args: argparse.Namespace) -> int:
     return 0
 
 
-def _json_ready(value: object) -> object:
-    """NaN and infinities (a figure with no samples, e.g. no NMPC solve) as null: strict JSON."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    return value
+class _SimProgress:
+    """tqdm's bar over simulated seconds, fed by the loop's ``progress(t, duration)`` callback."""
 
+    def __init__(self, duration_s: float) -> None:
+        from tqdm import tqdm
 
-def _write_atomic(path: Path, text: str) -> None:
-    """Write via a temporary file and rename, so a crash never leaves a half-written file."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.chmod(tmp, 0o644)  # mkstemp makes it private; outputs are for sharing
-    os.replace(tmp, path)
+        self.bar = tqdm(total=round(duration_s), unit="sim s", dynamic_ncols=True, leave=True)
+
+    def __call__(self, t: float, duration: float) -> None:
+        self.bar.update(max(0, round(t) - self.bar.n))
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from twin.loop import ClosedLoop, terminal_progress
+    from twin.loop import ClosedLoop
 
     sc = load_scenario(args.scenario, _parse_sets(args.set))
     out = Path(args.out) if args.out else Path("runs") / sc.scenario.name
@@ -94,7 +91,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             check_viewer(args.connect or DEFAULT_VIEWER_URL)
         except ValueError as exc:
             raise ScenarioError(str(exc)) from None
-    progress = terminal_progress if sys.stderr.isatty() else None
+    progress = _SimProgress(sc.scenario.duration_s) if sys.stderr.isatty() else None
     recorder, rrd_tmp, done = None, None, False
     created = not out.exists()
     try:
@@ -126,14 +123,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 if created and not any(out.iterdir()):
                     out.rmdir()
     if progress is not None:
-        sys.stderr.write("\n")
+        progress.close()
     out.mkdir(parents=True, exist_ok=True)
-    header = ",".join(result.columns)
-    lines = [header] + [",".join(f"{v:.6g}" for v in row) for row in result.rows]
-    _write_atomic(out / "timeseries.csv", "\n".join(lines) + "\n")
-    _write_atomic(
-        out / "summary.json", json.dumps(_json_ready(result.summary), indent=2, allow_nan=False) + "\n"
-    )
+    write_atomic(out / "timeseries.csv", timeseries_text(result.columns, result.rows))
+    write_atomic(out / "summary.json", summary_text(result.summary))
     s = result.summary
     clearance = "n/a" if s["clearance_m"] is None else f"{s['clearance_m']:.3f} m"
     print(
@@ -143,6 +136,35 @@ def _cmd_run(args: argparse.Namespace) -> int:
         f"failures={s['nmpc_failures']} sim={s['sim_s']:.1f} s realtime={s['realtime_factor']:.0f}x -> {out}"
     )
     return 0
+
+
+def _cmd_study(args: argparse.Namespace) -> int:
+    from twin.study import load_study, run_study
+
+    if args.workers is not None and args.workers < 1:
+        raise ScenarioError(f"--workers {args.workers}: must be >= 1")
+    study = load_study(args.study, seeds=args.seeds)
+    out = Path(args.out) if args.out else Path("runs") / "studies" / study.name
+    ray_address = False if args.ray is None else (args.ray or None)
+    outcome = run_study(
+        study,
+        out,
+        workers=args.workers,
+        ray_address=ray_address,
+        record=args.record,
+        progress=sys.stderr.isatty(),
+    )
+    print(
+        f"{study.name}: {outcome.total} runs, {outcome.skipped} already done, {outcome.ran} run now, "
+        f"{outcome.failed} failed, {outcome.lost} lost -> {out}/results.csv, {out}/report.md"
+    )
+    return 1 if outcome.lost else 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from twin.plot import cmd_plot
+
+    return cmd_plot(args)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -188,6 +210,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key"
     )
     drive.set_defaults(func=_cmd_drive)
+    study = sub.add_parser("study", help="run a study: scenarios x a grid of overrides x seeds")
+    study.add_argument("study", help="study TOML file")
+    study.add_argument("--out", default=None, help="output directory (default runs/studies/<study name>)")
+    study.add_argument(
+        "--workers", type=int, default=None, help="parallel runs (default: the number of cores)"
+    )
+    study.add_argument("--seeds", type=int, default=None, metavar="N", help="only the first N seeds")
+    study.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDRESS",
+        help="run on Ray: no value starts or joins a local Ray; 'auto' or an address, an existing cluster",
+    )
+    study.add_argument("--record", action="store_true", help="keep one recording.rrd per run")
+    study.set_defaults(func=_cmd_study)
+    plot = sub.add_parser("plot", help="the paper's figures from one run's timeseries.csv")
+    plot.add_argument("dir", help="a run's output directory (twin run --out, or a study's runs/<run id>)")
+    plot.set_defaults(func=_cmd_plot)
     return parser
 
 
