@@ -11,7 +11,6 @@ the truth goes to the metrics. twin/sensing.py holds the sensor hand-offs.
 from __future__ import annotations
 
 import math
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ from twin.metrics import SafetyMonitor, stats
 from twin.scenario import Scenario
 from twin.sensing import ObstacleSensing, PoseSensing
 from twin.sim import Twin
+from twin.world import ARM_ACTUATORS
 
 if TYPE_CHECKING:  # rerun is imported only when a run records
     from twin.recording import Recorder
@@ -38,6 +38,9 @@ if TYPE_CHECKING:  # rerun is imported only when a run records
 PATH_EXTENSION_M = 5.0
 # Safety and clearance are sampled at 50 Hz, whatever the sensors' rates.
 METRICS_PERIOD_S = 0.02
+# A [manipulator] schedule entry is applied at the first physics step whose time reaches its t_s
+# within this (the simulated time is a sum of time steps, off by rounding).
+SCHEDULE_EPS_S = 1e-9
 # A real sonar may report objects that are not obstacles; the NMPC gets this many spare slots.
 SPARE_OBSTACLE_SLOTS = 1
 
@@ -80,6 +83,7 @@ def timeseries_columns(n_obstacles: int) -> list[str]:
             f"obs{i}_{k}"
             for k in ("x", "y", "vx", "vy", "x_est", "y_est", "vx_est", "vy_est", "r_th", "clearance")
         ]
+    cols += [f"arm_{j}" for j in ARM_ACTUATORS]  # last, so that no earlier column moves
     return cols
 
 
@@ -206,6 +210,8 @@ class ClosedLoop:
         reached = False
         last_clear = np.full(n_obs, np.nan)
         columns = timeseries_columns(n_obs)
+        schedule = [(e.t_s, e.joints()) for e in sc.manipulator.schedule]
+        next_entry = 0  # the first schedule entry not applied yet
         radii = tuple(o.radius_m for o in sc.obstacles)
         if recorder is not None:
             s_dense = np.linspace(0.0, self.path.length, max(2, int(self.path.length / 0.05)))
@@ -221,6 +227,9 @@ class ClosedLoop:
         for k in range(n_total + 1):
             truth = tw.truth()
             t = tw.time
+            while next_entry < len(schedule) and t >= schedule[next_entry][0] - SCHEDULE_EPS_S:
+                tw.set_arm_targets(**schedule[next_entry][1])  # held by the servos until changed
+                next_entry += 1
             if k % n_cam == 0:
                 pose.capture(t, truth)
             pose.deliver(t)
@@ -292,6 +301,7 @@ class ClosedLoop:
                     tr = self.tracker.tracks.get(oid) if oid is not None else None
                     est = [*tr.position, *tr.velocity, tr.r_th] if tr is not None else [math.nan] * 5
                     row += [*obs_true[i], *est, last_clear[i]]
+                row += [*tw.arm_positions()]
                 rows.append(row)
                 if recorder is not None:
                     x_pred = res.x_pred if res is not None else None
@@ -330,12 +340,3 @@ class ClosedLoop:
             },
         }
         return RunResult(summary, columns, np.array(rows, dtype=float))
-
-
-def terminal_progress(t: float, duration: float) -> None:
-    """A one-line progress bar on stderr."""
-    width = 30
-    frac = min(1.0, t / duration)
-    bar = "#" * int(frac * width)
-    sys.stderr.write(f"\r[{bar:<{width}}] {t:6.1f} / {duration:.0f} s")
-    sys.stderr.flush()

@@ -3,7 +3,7 @@
 One explicit ``rr.RecordingStream`` per run, written to ``DIR/recording.rrd`` and/or streamed to
 a viewer (``--connect``). Time is the ``sim_time`` timeline (a duration, s of simulated time).
 
-Entities (``ENTITIES`` lists them with what they hold):
+Entities:
 
 - ``world/pool/*``, ``world/path`` (static): floor, walls, the reference path;
 - ``world/vehicle`` (Transform3D per control cycle) with the static hull shape under it, and
@@ -17,7 +17,8 @@ Entities (``ENTITIES`` lists them with what they hold):
 - ``camera/image``: overhead frames as JPEG at ``[recording] camera_rate_hz``;
 - ``plots/...``: x, y, psi against the reference; u, v, r against the ESO; each tau_d against its
   estimate (paper Fig. 6); f_u, f_r (Fig. 7); fin frequencies (Fig. 10b); KF obstacle velocity
-  against the truth (Fig. 8); clearance per obstacle; NMPC solve time.
+  against the truth (Fig. 8); clearance per obstacle; NMPC solve time; ``plots/arm/<joint>``:
+  each manipulator joint's measured position against its servo target (rad; gripper m).
 
 A default blueprint puts the 3D scene large on the left, the camera and the plots beside it.
 """
@@ -35,7 +36,7 @@ import rerun.blueprint as rrb
 
 from sensors.camera import current_kinematics, overhead_scene
 from twin.scenario import Scenario
-from twin.world import VEHICLE_PREFIX, WALL_NAMES
+from twin.world import ARM_ACTUATORS, VEHICLE_PREFIX, WALL_NAMES
 
 APPLICATION_ID = "ubvms_twin"
 DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"  # where a plain `rerun` listens
@@ -61,6 +62,9 @@ SERIES = {
     "plots/fins": ("fin_left_hz", "fin_right_hz"),
     "plots/nmpc_ms": ("nmpc_ms",),
 }
+# The manipulator: entity -> the timeseries column of the joint's measured position; its plot
+# also carries the servo's target (the commanded ctrl, not a timeseries column).
+ARM_SERIES = {f"plots/arm/{j}": f"arm_{j}" for j in ARM_ACTUATORS}
 TRUTH_COLOUR = (40, 40, 40)
 ESTIMATE_COLOUR = (230, 90, 20)
 
@@ -127,6 +131,7 @@ class Recorder:
         ]
         if n_obs:
             plots.append(rrb.TimeSeriesView(origin="plots/clearance", name="clearance"))
+        plots.append(rrb.TimeSeriesView(origin="plots/arm", name="arm joints vs targets"))
         plots.append(rrb.TimeSeriesView(origin="plots/nmpc_ms", name="NMPC solve time (ms)"))
         return rrb.Blueprint(
             rrb.Horizontal(
@@ -190,6 +195,13 @@ class Recorder:
             colours = [TRUTH_COLOUR, ESTIMATE_COLOUR][: len(cols)]
             rec.log(entity, rr.SeriesLines(names=list(cols), colors=colours), static=True)
         self._series = series
+        self._arm_act = [model.actuator(VEHICLE_PREFIX + a).id for a in ARM_ACTUATORS]
+        for entity, col in ARM_SERIES.items():
+            rec.log(
+                entity,
+                rr.SeriesLines(names=[col, f"{col}_target"], colors=[TRUTH_COLOUR, ESTIMATE_COLOUR]),
+                static=True,
+            )
 
     # ------------------------------------------------------------------ per cycle
 
@@ -291,6 +303,8 @@ class Recorder:
             self._returns = []
         for entity, cols in self._series.items():
             rec.log(entity, rr.Scalars([row[c] for c in cols]))
+        for (entity, col), act in zip(ARM_SERIES.items(), self._arm_act, strict=True):
+            rec.log(entity, rr.Scalars([row[col], float(data.ctrl[act])]))
         self.rows += 1
 
     def frame_due(self, t: float) -> bool:

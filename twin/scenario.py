@@ -8,8 +8,8 @@ value and what is allowed.
 
 Overrides use dotted keys, ``section.key=value`` (and ``obstacles.N.key`` for
 the N-th obstacle, counting from 0). A string value is read as a TOML value
-(``3``, ``1.5``, ``true``, ``[1, 2]``, ``"text"``); if that fails it is taken
-as a bare string.
+(``3``, ``1.5``, ``true``, ``[1, 2]``, ``"text"``, ``[{t_s = 2.0, elbow = -1.0}]``); if that
+fails it is taken as a bare string.
 """
 
 from __future__ import annotations
@@ -27,8 +27,11 @@ if TYPE_CHECKING:
     from sensors.sonar import SonarParams
 
 __all__ = [
+    "ARM_RANGES",
+    "ArmTarget",
     "CurrentConfig",
     "DisturbanceConfig",
+    "ManipulatorConfig",
     "ObstacleConfig",
     "PathConfig",
     "PhysicsConfig",
@@ -388,6 +391,53 @@ class RecordingConfig:
     jpeg_quality: int = _f(80, "JPEG quality of the recorded frames (1-100)", ge=1, le=100)
 
 
+# The manipulator's servo ranges (rad; gripper: finger opening, m): models/ubvms/ubvms.xml, where
+# the arm's position actuators inherit their joints' ranges and the gripper's is its ctrlrange
+# (tests/test_manipulator.py checks these against the compiled model).
+ARM_RANGES: dict[str, tuple[float, float]] = {
+    "shoulder_yaw": (-1.57, 1.57),
+    "shoulder_pitch": (-1.75, 0.2),
+    "elbow": (-2.9, 0.1),
+    "wrist_roll": (-3.14, 3.14),
+    "gripper": (0.0, 0.03),
+}
+
+
+@dataclass(frozen=True)
+class ArmTarget:
+    """One ``[manipulator] schedule`` entry: at ``t_s`` the arm's servos get these position
+    targets; a joint left out keeps its target. Zero is the stowed pose."""
+
+    t_s: float = _f(0.0, "simulated time the targets are applied at (s); entries in increasing order", ge=0.0)
+    shoulder_yaw: float | None = _f(
+        None, "shoulder yaw target (rad, [-1.57, 1.57], about the vertical); unset = unchanged"
+    )
+    shoulder_pitch: float | None = _f(
+        None, "shoulder pitch target (rad, [-1.75, 0.2], - = forward, out in front); unset = unchanged"
+    )
+    elbow: float | None = _f(None, "elbow target (rad, [-2.9, 0.1], - = unfolding); unset = unchanged")
+    wrist_roll: float | None = _f(None, "wrist roll target (rad, [-3.14, 3.14]); unset = unchanged")
+    gripper: float | None = _f(None, "finger opening target (m, [0, 0.03]); unset = unchanged")
+
+    def joints(self) -> dict[str, float]:
+        """The targets this entry sets, by joint (the keywords of ``Twin.set_arm_targets``)."""
+        return {j: getattr(self, j) for j in ARM_RANGES if getattr(self, j) is not None}
+
+
+@dataclass(frozen=True)
+class ManipulatorConfig:
+    """``[manipulator]``: a schedule of joint targets for the arm's position servos during a run
+    (twin/loop.py). Each servo follows its target through a 0.5 s first-order smoothing. The arm's
+    reaction on the hull is a disturbance the controller's model does not know. Entries past
+    ``scenario.duration_s`` are never applied."""
+
+    schedule: tuple[ArmTarget, ...] = _f(
+        (),
+        "entries {t_s = ..., <joint> = ...}, t_s strictly increasing; each names at least one of "
+        "shoulder_yaw, shoulder_pitch, elbow, wrist_roll, gripper; empty = stowed all run",
+    )
+
+
 @dataclass(frozen=True)
 class Scenario:
     """A whole scenario. ``source`` is the file it came from (for messages)."""
@@ -402,6 +452,7 @@ class Scenario:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     sensors: SensorsConfig = field(default_factory=SensorsConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
+    manipulator: ManipulatorConfig = field(default_factory=ManipulatorConfig)
     obstacles: tuple[ObstacleConfig, ...] = ()
     source: str = "<memory>"
 
@@ -421,6 +472,7 @@ _SECTION_TYPES: dict[str, type] = {
     "controller": ControllerConfig,
     "sensors": SensorsConfig,
     "recording": RecordingConfig,
+    "manipulator": ManipulatorConfig,
 }
 
 
@@ -480,6 +532,8 @@ def _describe(tp: Any) -> str:
         if len(args) == 2 and args[1] is Ellipsis:
             return f"[{_describe(args[0])}, ...]"
         return "[" + ", ".join(_describe(a) for a in args) + "]"
+    if dataclasses.is_dataclass(tp):
+        return "table"
     return getattr(tp, "__name__", str(tp))
 
 
@@ -645,10 +699,43 @@ def _check_sensors(sc: Scenario) -> None:
         raise _fail(sc.source, f"sensors.sonar.{key}", value, str(exc).split(": ", 1)[-1]) from None
 
 
+def _check_manipulator(sc: Scenario) -> None:
+    prev = None
+    for i, entry in enumerate(sc.manipulator.schedule):
+        key = f"manipulator.schedule[{i}]"
+        joints = entry.joints()
+        if not joints:
+            raise _fail(
+                sc.source,
+                key,
+                {"t_s": entry.t_s},
+                "an entry must name at least one of " + ", ".join(ARM_RANGES),
+            )
+        if prev is not None and not entry.t_s > prev:
+            raise _fail(
+                sc.source,
+                f"{key}.t_s",
+                entry.t_s,
+                f"must be > the previous entry's t_s ({prev:g} s): entries in increasing time order",
+            )
+        prev = entry.t_s
+        for j, value in joints.items():
+            lo, hi = ARM_RANGES[j]
+            if not lo <= value <= hi:
+                unit = "m" if j == "gripper" else "rad"
+                raise _fail(
+                    sc.source,
+                    f"{key}.{j}",
+                    value,
+                    f"must be within the joint's range [{lo:g}, {hi:g}] {unit}",
+                )
+
+
 def _check_consistency(sc: Scenario) -> None:
     """Checks that involve more than one key."""
     _check_clocks(sc)
     _check_sensors(sc)
+    _check_manipulator(sc)
     src, pool = sc.source, sc.pool
     start = sc.vehicle.initial_state[:2]
     if not _inside_pool(pool, start, sc.vehicle.radius_m):

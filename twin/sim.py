@@ -11,7 +11,7 @@ from twin.fluid import Current, Disturbance, FluidModel
 from twin.obstacles import MovingObstacle
 from twin.rng import component_rng
 from twin.scenario import Scenario
-from twin.world import ARM_ACTUATORS, VEHICLE_PREFIX, World, build_world
+from twin.world import ARM_ACTUATORS, ARM_JOINTS, VEHICLE_PREFIX, World, build_world
 
 _NONE, _VEHICLE, _WALL, _OBSTACLE = 0, 1, 2, 3
 # A contact that breaks for less than this and resumes belongs to the same episode: soft
@@ -45,6 +45,10 @@ class Twin:
             m.actuator(VEHICLE_PREFIX + "fin_right").id,
         )
         self._arm_act = {a: m.actuator(VEHICLE_PREFIX + a).id for a in ARM_ACTUATORS}
+        self._arm_qadr = [int(m.joint(VEHICLE_PREFIX + j).qposadr[0]) for j in ARM_JOINTS]
+        self._finger_qadr = [
+            int(m.joint(VEHICLE_PREFIX + f).qposadr[0]) for f in ("finger_left", "finger_right")
+        ]
         self._hull = m.body(VEHICLE_PREFIX + "hull").id
         kind = np.zeros(m.ngeom, dtype=np.int8)
         owner = np.full(m.ngeom, -1, dtype=np.int32)
@@ -208,6 +212,14 @@ class Twin:
         """Current thrust of the left and right fin (N), after the build-up lag."""
         f = self.data.actuator_force
         return float(f[self._fin_act[0]]), float(f[self._fin_act[1]])
+
+    def arm_positions(self) -> np.ndarray:
+        """Measured manipulator positions [shoulder_yaw, shoulder_pitch, elbow, wrist_roll rad,
+        gripper m]; the gripper is the finger opening its servo controls (the mean of the two
+        fingers' slides). Zero is the stowed pose."""
+        q = self.data.qpos
+        fl, fr = self._finger_qadr
+        return np.array([*q[self._arm_qadr], 0.5 * (q[fl] + q[fr])])
 
     def obstacle_states(self) -> np.ndarray:
         """True obstacle states, one row each: [x m, y m, vx m/s, vy m/s] (world frame)."""
