@@ -250,14 +250,14 @@ def test_the_shipped_studies_load_with_their_sizes() -> None:
     assert {"table2", "scan_period", "sensor_realism", "eso_ablation"} <= names
     sizes = {p.stem: load_study(p) for p in STUDIES}
     t2 = sizes["table2"]
-    assert len(t2.jobs()) == 3 * 2 * 50 and min(t2.seeds) >= 1000
+    assert len(t2.runs()) == 3 * 2 * 50 and min(t2.seeds) >= 1000
     assert len(t2.references) == 6
     sp = sizes["scan_period"]
     periods = dict(sp.grid)["sensors.sonar.scan_period_s"]
     assert len(periods) >= 6 and min(periods) <= 1.0 and max(periods) >= 12.0 and len(sp.seeds) >= 20
     assert dict(sp.fixed)["sensors.camera.mode"] == "ideal"
     sr = sizes["sensor_realism"]
-    assert len(sr.jobs()) == 3 * 2 * 2 * 2 * len(sr.seeds) and len(sr.seeds) >= 20
+    assert len(sr.runs()) == 3 * 2 * 2 * 2 * len(sr.seeds) and len(sr.seeds) >= 20
     assert all(min(s.seeds) >= 1000 for s in sizes.values())
     # --seeds N takes the first N.
     assert load_study(STUDIES[0], seeds=2).seeds == load_study(STUDIES[0]).seeds[:2]
@@ -394,3 +394,23 @@ def test_study_errors_name_the_study_file(tmp_path: Path) -> None:
         load_study(
             _write(tmp_path / "s.toml", f'[study]\nname = "x"\nscenarios = ["{SCENARIO}"]\nseeds = -2\n')
         )
+
+
+def test_twin_plot_on_a_study_run_and_on_bad_input(tiny_local: Path, tmp_path: Path) -> None:
+    """`twin plot DIR` as a user runs it, on one of a study's run directories (a study writes
+    what `twin run` writes), and exit 2 with one line on a directory without a run."""
+    run_dir = tmp_path / "run"
+    src = tiny_local / "runs" / "paper_curve_1obs.use_prior=true.qu=0.1_0.1.seed1000"
+    run_dir.mkdir()
+    for name in ("timeseries.csv", "summary.json"):
+        (run_dir / name).write_bytes((src / name).read_bytes())
+    res = run_twin("plot", str(run_dir))
+    assert res.returncode == 0, res.stderr
+    pngs = sorted(p.name for p in (run_dir / "figures").glob("*.png"))
+    assert pngs == sorted(
+        ["path.png", "velocity.png", "disturbance.png", "input.png", "obstacle_velocity.png",
+         "clearance.png", "cross_track.png"]
+    )  # fmt: skip
+    res = run_twin("plot", str(tmp_path / "nothing"))
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert not (tmp_path / "nothing").exists()

@@ -794,6 +794,17 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> 
         raise ScenarioError(f"{src}: no such scenario file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{src}: cannot read: {exc}") from None
+    return scenario_from_text(text, src, overrides)
+
+
+def scenario_from_text(text: str, src: str = "<memory>", overrides: dict[str, Any] | None = None) -> Scenario:
+    """Validate a scenario given as TOML text (``src`` names it in messages), with overrides as
+    :func:`load_scenario` takes them. A study ships the text to its workers, so a Ray node needs
+    no copy of the scenario files.
+
+    Raises:
+        ScenarioError: bad TOML, or an invalid key or value.
+    """
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -60,7 +60,7 @@ from pathlib import Path
 from typing import Any
 
 from twin.outputs import summary_text, timeseries_text, write_atomic
-from twin.scenario import ScenarioError, load_scenario
+from twin.scenario import ScenarioError, load_scenario, scenario_from_text
 
 DEFAULT_FIRST_SEED = 1000
 # Summary fields that measure the machine, not the method: they differ between two runs of
@@ -76,7 +76,8 @@ class Job:
     """One run of a study: a base scenario, a grid cell and a seed."""
 
     run_id: str
-    scenario_file: str  # absolute path
+    scenario_file: str  # absolute path, for messages
+    scenario_text: str  # the file's TOML, read when the jobs are made: workers need no copy
     scenario: str  # the scenario's name (after the fixed overrides)
     cell: tuple[tuple[str, Any], ...]  # (grid key, value) in the grid's order
     overrides: tuple[tuple[str, Any], ...]  # fixed + cell, as load_scenario takes them
@@ -121,18 +122,37 @@ class Study:
             tuple(zip(keys, combo, strict=True)) for combo in itertools.product(*(v for _, v in self.grid))
         ]
 
-    def jobs(self, record: bool = False) -> list[Job]:
-        """Every run: scenarios x cells x seeds."""
+    def runs(self) -> list[tuple[str, str, tuple[tuple[str, Any], ...], int]]:
+        """Every run as (run id, scenario name, cell, seed): scenarios x cells x seeds."""
         out = []
         short = _short_keys(self.grid_keys)
-        for path, name in zip(self.scenario_files, self.scenario_names, strict=True):
+        for name in self.scenario_names:
             for cell in self.cells():
                 slug = ".".join(f"{short[k]}={_slug(v)}" for k, v in cell)
-                for seed in self.seeds:
-                    run_id = _run_id(name, slug, seed)
-                    overrides = tuple((k, _as_override(v)) for k, v in (*self.fixed, *cell))
-                    out.append(Job(run_id, str(path), name, cell, overrides, seed, record))
+                out += [(_run_id(name, slug, seed), name, cell, seed) for seed in self.seeds]
         return out
+
+    def jobs(self, record: bool = False) -> list[Job]:
+        """Every run as a job. The scenario files are read now (a job carries its scenario's
+        text, so a Ray node needs no copy of the files)."""
+        texts = {}
+        for path, name in zip(self.scenario_files, self.scenario_names, strict=True):
+            try:
+                texts[name] = (str(path), path.read_text(encoding="utf-8"))
+            except (OSError, UnicodeDecodeError) as exc:
+                raise ScenarioError(f"{self.source}: study.scenarios: {path}: cannot read: {exc}") from None
+        return [
+            Job(
+                run_id,
+                *texts[name],
+                name,
+                cell,
+                tuple((k, _as_override(v)) for k, v in (*self.fixed, *cell)),
+                seed,
+                record,
+            )
+            for run_id, name, cell, seed in self.runs()
+        ]
 
     def identity(self) -> dict:
         """What pins a study's output directory: everything but the seed count."""
@@ -176,6 +196,8 @@ def _slug(value: Any) -> str:
         text = str(int(value))
     else:
         text = json.dumps(value) if not isinstance(value, str) else value
+    if len(text) > 40:  # a long value (an arm schedule, say): a short digest keeps ids readable
+        return "h" + hashlib.sha256(text.encode()).hexdigest()[:10]
     return re.sub(r"[^A-Za-z0-9._+-]+", "_", text).strip("_") or "_"
 
 
@@ -391,7 +413,7 @@ def run_job(job: Job) -> dict:
     try:
         from twin.loop import ClosedLoop
 
-        sc = load_scenario(job.scenario_file, dict(job.overrides))
+        sc = scenario_from_text(job.scenario_text, job.scenario_file, dict(job.overrides))
         recorder, rrd_path = None, None
         if job.record:
             import tempfile
@@ -599,7 +621,10 @@ def run_study(
             ) from None
     prepare_out(study, out)
     _clean_temporaries(out)
-    todo = [j for j in jobs if not _done(out, j)]
+    # Seed-major order: a study stopped part-way has the same seeds done in every cell, so its
+    # partial report compares like with like. The order changes nothing in any run.
+    rank = {seed: i for i, seed in enumerate(study.seeds)}
+    todo = sorted((j for j in jobs if not _done(out, j)), key=lambda j: rank[j.seed])
     failed = sum((out / "runs" / j.run_id / "error.json").is_file() for j in jobs)
     bar = None
     if progress:
@@ -661,10 +686,10 @@ def _cell_text(v: Any) -> str:
 def collect_rows(study: Study, out: Path) -> list[dict[str, Any]]:
     """One row per finished job of the study (in the study's order), flattened summaries."""
     rows = []
-    for job in study.jobs():
-        d = out / "runs" / job.run_id
-        row: dict[str, Any] = {"run_id": job.run_id, "scenario": job.scenario, "seed": job.seed}
-        row.update(dict(job.cell))
+    for run_id, name, cell, seed in study.runs():
+        d = out / "runs" / run_id
+        row: dict[str, Any] = {"run_id": run_id, "scenario": name, "seed": seed}
+        row.update(dict(cell))
         if (d / "summary.json").is_file():
             summary = json.loads((d / "summary.json").read_text(encoding="utf-8"))
             row["status"], row["error"] = "ok", None

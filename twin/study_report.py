@@ -5,6 +5,7 @@ published figures, and matplotlib figures (``DIR/report.md``, ``DIR/cells.csv``,
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import math
@@ -77,8 +78,8 @@ def cell_stats(rows: list[dict[str, Any]]) -> dict[str, float]:
         "travelled_mean": mean("travelled_m"),
         "cross_track_mean": mean("cross_track_m.mean"),
         "collisions_mean": mean("collisions"),
-        "collision_runs": sum(_num(r.get("collisions")) > 0 for r in ok),
-        "reached_goal": sum(_truth(r.get("reached_goal")) for r in ok),
+        "collision_runs": int(sum(_num(r.get("collisions")) > 0 for r in ok)),
+        "reached_goal": int(sum(_truth(r.get("reached_goal")) for r in ok)),
         "nmpc_median_ms": float(np.median(nmpc)) if nmpc.size else math.nan,
         "nmpc_failures": int(np.nansum([_num(r.get("nmpc_failures")) for r in ok])) if ok else 0,
     }
@@ -115,6 +116,16 @@ def group_cells(study: Study, rows: list[dict[str, Any]]) -> list[tuple[str, tup
     return out
 
 
+def _shown(v: Any) -> str:
+    """A grid value as the report's tables show it: long values (an arm schedule) abridged to
+    their size and a digest (the full value is in results.csv)."""
+    text = _key_value(v)
+    if len(text) <= 40:
+        return text
+    size = f"{len(v)} entries " if isinstance(v, (list, tuple)) else ""
+    return f"{size}#{hashlib.sha256(text.encode()).hexdigest()[:6]}"
+
+
 def _f(v: float, digits: int = 3) -> str:
     return "n/a" if not math.isfinite(v) else f"{v:.{digits}f}"
 
@@ -124,7 +135,7 @@ def _pct(v: float) -> str:
 
 
 def _cell_label(cell: tuple, short: bool = True) -> str:
-    return ", ".join(f"{k.rsplit('.', 1)[-1] if short else k}={_key_value(v)}" for k, v in cell) or "-"
+    return ", ".join(f"{k.rsplit('.', 1)[-1] if short else k}={_shown(v)}" for k, v in cell) or "-"
 
 
 def write_report(study: Study, out: Path, rows: list[dict[str, Any]]) -> None:
@@ -137,11 +148,17 @@ def write_report(study: Study, out: Path, rows: list[dict[str, Any]]) -> None:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["scenario", *keys, *STAT_COLUMNS])
     for name, cell, st in stats:
-        w.writerow([name, *(_key_value(v) for _, v in cell), *(repr(float(st[c])) for c in STAT_COLUMNS)])
+        w.writerow(
+            [
+                name,
+                *(_key_value(v) for _, v in cell),
+                *(str(st[c]) if isinstance(st[c], int) else repr(float(st[c])) for c in STAT_COLUMNS),
+            ]
+        )
     write_atomic(out / "cells.csv", buf.getvalue())
 
     figures = _figures(study, out, stats)
-    total = len(study.jobs())
+    total = len(study.runs())
     done = sum(s["runs"] + s["failed"] for _, _, s in stats)
     lines = [
         f"# Study `{study.name}`",
@@ -169,7 +186,7 @@ def write_report(study: Study, out: Path, rows: list[dict[str, Any]]) -> None:
     for name, cell, st in stats:
         lines.append(
             f"| {name} | "
-            + " | ".join(_key_value(v) for _, v in cell)
+            + " | ".join(_shown(v) for _, v in cell)
             + (" | " if keys else "")
             + f"{st['runs']} | {st['successes']}/{st['runs']} ({_pct(st['success_rate'])}) | "
             f"{_pct(st['success_lo'])}-{_pct(st['success_hi'])} | {_f(st['clearance_mean'])} | "
@@ -204,6 +221,7 @@ def write_report(study: Study, out: Path, rows: list[dict[str, Any]]) -> None:
                 f"{_f(st['clearance_mean']) if st else 'n/a'} | {_f(rv.get('travelled_m', math.nan), 2)} | "
                 f"{_f(st['travelled_mean'], 2) if st else 'n/a'} |"
             )
+    lines += _tracking_lines(out, groups)
     failed = [r for r in rows if r.get("status") == "failed"]
     if failed:
         lines += ["", "## Runs that raised", ""]
@@ -214,6 +232,87 @@ def write_report(study: Study, out: Path, rows: list[dict[str, Any]]) -> None:
         lines += ["", "## Figures", ""]
         lines += [f"![{p.stem}](figures/{p.name})" for p in figures]
     write_atomic(out / "report.md", "\n".join(lines) + "\n")
+
+
+def run_tracking(run_dir: Path) -> list[dict[str, float]]:
+    """How each obstacle was tracked in one run, from its ``timeseries.csv`` (one dict per
+    obstacle): ``seen_m``, the vehicle-obstacle centre distance when its track first appears;
+    ``seen_after_start_s``, the time from the obstacle starting to move to that (negative: seen
+    while still standing); ``r_th_at_closest_m`` and ``r_th_max_m``, the robust radius at the
+    closest approach and its maximum; ``blind_near_s``, the time within 2 m of the vehicle
+    without a track. Empty for a run without obstacles or without a time series."""
+    path = run_dir / "timeseries.csv"
+    if not path.is_file():
+        return []
+    with open(path, newline="", encoding="utf-8") as f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        rows = np.array([[float(v) for v in r] for r in reader], dtype=float)
+    if header is None or rows.size == 0:
+        return []
+    col = {c: i for i, c in enumerate(header)}
+    t, x, y = rows[:, col["t"]], rows[:, col["x"]], rows[:, col["y"]]
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    out = []
+    i = 0
+    while f"obs{i}_x" in col:
+        ox, oy = rows[:, col[f"obs{i}_x"]], rows[:, col[f"obs{i}_y"]]
+        speed = np.hypot(rows[:, col[f"obs{i}_vx"]], rows[:, col[f"obs{i}_vy"]])
+        tracked = np.isfinite(rows[:, col[f"obs{i}_x_est"]])
+        r_th = rows[:, col[f"obs{i}_r_th"]]
+        dist = np.hypot(x - ox, y - oy)
+        closest = int(np.argmin(dist))
+        seen = int(np.argmax(tracked)) if tracked.any() else None
+        moving = int(np.argmax(speed > 0)) if (speed > 0).any() else None
+        out.append(
+            {
+                "seen_m": float(dist[seen]) if seen is not None else math.nan,
+                "seen_after_start_s": (
+                    float(t[seen] - t[moving]) if seen is not None and moving is not None else math.nan
+                ),
+                "r_th_at_closest_m": float(r_th[closest]),
+                "r_th_max_m": float(np.nanmax(r_th)) if np.isfinite(r_th).any() else math.nan,
+                "blind_near_s": float(np.sum((dist < 2.0) & ~tracked) * dt),
+            }
+        )
+        i += 1
+    return out
+
+
+TRACKING_KEYS = ("seen_m", "seen_after_start_s", "r_th_at_closest_m", "r_th_max_m", "blind_near_s")
+
+
+def _tracking_lines(out: Path, groups: list[tuple[str, tuple, list[dict]]]) -> list[str]:
+    """The report's tracking table: per cell, medians over its runs' obstacles."""
+    lines = []
+    for name, cell, members in groups:
+        per = [
+            o for r in members if r.get("status") == "ok" for o in run_tracking(out / "runs" / r["run_id"])
+        ]
+        if not per:
+            continue
+        med = {k: float(np.nanmedian([o[k] for o in per])) if per else math.nan for k in TRACKING_KEYS}
+        lines.append(
+            f"| {name} | {_cell_label(cell)} | {len(per)} | {_f(med['seen_m'], 2)} | "
+            f"{_f(med['seen_after_start_s'], 1)} | {_f(med['r_th_at_closest_m'], 2)} | "
+            f"{_f(med['r_th_max_m'], 2)} | {_f(med['blind_near_s'], 1)} |"
+        )
+    if not lines:
+        return []
+    return [
+        "",
+        "## Tracking (from the runs' time series)",
+        "",
+        "Medians over the cell's obstacles and runs: the vehicle-obstacle distance when the track "
+        "first appears; the time from the obstacle starting to move to that (negative: seen while "
+        "it stood still); r_th at the closest approach and its maximum; the time spent within 2 m "
+        "of the vehicle with no track.",
+        "",
+        "| scenario | cell | obstacles | first seen at (m) | seen after start (s) | r_th at closest (m) "
+        "| r_th max (m) | blind within 2 m (s) |",
+        "|---|---|---|---|---|---|---|---|",
+        *lines,
+    ]
 
 
 def _seed_text(seeds: tuple[int, ...]) -> str:
