@@ -4,14 +4,13 @@ arm's reaction on the hull, and the arm plots in the Rerun recording. Real MuJoC
 from __future__ import annotations
 
 import math
-from collections import defaultdict
 from pathlib import Path
 
 import mujoco
 import numpy as np
 import pytest
 from conftest import ROOT
-from rerun.chunk import RrdReader
+from test_recording import _read
 
 from twin.loop import ClosedLoop, RunResult, timeseries_columns
 from twin.recording import ARM_SERIES, Recorder
@@ -211,21 +210,6 @@ def test_the_moving_arm_disturbs_the_hull(runs) -> None:
     # The arm really moved in the arm run and not in the other.
     assert np.abs(_col(still, "arm_shoulder_pitch")).max() < 2e-3
     assert _col(arm, "arm_shoulder_pitch").min() < -1.1
-
-
-def _read(path: Path) -> dict[str, dict]:
-    out: dict[str, dict] = defaultdict(lambda: {"rows": 0, "static": False, "cols": defaultdict(list)})
-    for chunk in RrdReader(str(path)).stream().to_chunks():
-        e = out[str(chunk.entity_path).lstrip("/")]
-        e["rows"] += chunk.num_rows
-        e["static"] = e["static"] or chunk.is_static
-        batch = chunk.to_record_batch()
-        for name in batch.schema.names:
-            if name == "sim_time":
-                e["cols"][name] += [v.value / 1e9 for v in batch.column(name)]
-            elif name.startswith("Scalars:"):
-                e["cols"][name] += batch.column(name).to_pylist()
-    return out
 
 
 def test_the_recording_plots_the_arm(runs) -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import pytest
 from conftest import ROOT
 
 from twin.loop import ClosedLoop
+from twin.outputs import summary_text, timeseries_text
 from twin.plot import build_figures, cmd_plot, load_run, plot_run
 from twin.scenario import ScenarioError, load_scenario
 
@@ -30,28 +30,15 @@ ALL = [
 IDEAL = {"sensors.camera.mode": '"ideal"', "sensors.sonar.mode": '"ideal"', "scenario.duration_s": "50"}
 
 
-def _json_ready(value: object) -> object:
-    """As ``twin run`` writes summary.json: non-finite floats as null."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    return value
-
-
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real 50 s paper_curve_1obs run (ideal sensors, seed 0), written as ``twin run`` writes it."""
     sc = load_scenario(ROOT / "scenarios" / "paper_curve_1obs.toml", IDEAL)
     result = ClosedLoop(sc, seed=0).run()
     out = tmp_path_factory.mktemp("run")
-    lines = [",".join(result.columns)] + [",".join(f"{v:.6g}" for v in row) for row in result.rows]
-    (out / "timeseries.csv").write_text("\n".join(lines) + "\n")
-    (out / "summary.json").write_text(
-        json.dumps(_json_ready(result.summary), indent=2, allow_nan=False) + "\n"
-    )
+    # As twin run writes them.
+    (out / "timeseries.csv").write_text(timeseries_text(result.columns, result.rows))
+    (out / "summary.json").write_text(summary_text(result.summary))
     return out
 
 

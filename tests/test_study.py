@@ -98,7 +98,8 @@ def test_the_report_is_recomputed_from_results_csv(tiny_local: Path) -> None:
     cells = list(csv.DictReader(open(tiny_local / "cells.csv", encoding="utf-8")))
     assert len(cells) == 4
     report = (tiny_local / "report.md").read_text()
-    table = [line for line in report.splitlines() if line.startswith("| paper_curve_1obs |")]
+    first = report.split("\n| scenario |", 1)[1].split("\n\n", 1)[0]  # the cells' table
+    table = [line for line in first.splitlines() if line.startswith("| paper_curve_1obs |")]
     assert len(table) == 4
     for cell, line in zip(cells, table, strict=True):
         members = [

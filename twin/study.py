@@ -533,6 +533,10 @@ def _ray(jobs: list[Job], address: str | None, workers: int, on_result: Callable
             if address:  # 'auto' or an address: an existing cluster
                 ray.init(address=address, **kwargs)
             else:  # start or join a local Ray
+                # Ray runs its workers at nice 15 by default: beside any other load on this
+                # machine they then get almost no CPU (measured: a run 17x slower). A Ray started
+                # here for a study runs its workers at the driver's priority.
+                os.environ.setdefault("RAY_worker_niceness", "0")
                 try:
                     ray.init(num_cpus=workers, **kwargs)
                 except ValueError:  # a local cluster is running already: join it as it is
@@ -671,7 +675,8 @@ def _flat_summary(summary: dict, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _cell_text(v: Any) -> str:
+def cell_text(v: Any) -> str:
+    """A value as results.csv writes it (also the key that groups rows into cells)."""
     if v is None:
         return ""
     if isinstance(v, bool):
@@ -724,7 +729,7 @@ def write_results(study: Study, out: Path) -> list[dict[str, Any]]:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
     for r in rows:
-        w.writerow([_cell_text(r.get(c)) for c in cols])
+        w.writerow([cell_text(r.get(c)) for c in cols])
     write_atomic(out / "results.csv", buf.getvalue())
     from twin.study_report import write_report
 

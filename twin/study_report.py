@@ -7,7 +7,6 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
-import json
 import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -15,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from twin.outputs import write_atomic
+from twin.study import cell_text
 
 if TYPE_CHECKING:
     from twin.study import Study
@@ -92,25 +92,14 @@ STAT_COLUMNS = (
 )  # fmt: skip
 
 
-def _key_value(v: Any) -> str:
-    """A grid value as results.csv writes it (the key that groups rows into cells)."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, (list, dict)):
-        return json.dumps(v)
-    return str(v)
-
-
 def group_cells(study: Study, rows: list[dict[str, Any]]) -> list[tuple[str, tuple, list[dict]]]:
     """Rows grouped into (scenario, cell, rows), in the study's order (empty cells are left out)."""
     keys = study.grid_keys
     out = []
     for name in study.scenario_names:
         for cell in study.cells():
-            want = [_key_value(v) for _, v in cell]
-            members = [r for r in rows if r["scenario"] == name and [_key_value(r[k]) for k in keys] == want]
+            want = [cell_text(v) for _, v in cell]
+            members = [r for r in rows if r["scenario"] == name and [cell_text(r[k]) for k in keys] == want]
             if members:
                 out.append((name, cell, members))
     return out
@@ -119,7 +108,7 @@ def group_cells(study: Study, rows: list[dict[str, Any]]) -> list[tuple[str, tup
 def _shown(v: Any) -> str:
     """A grid value as the report's tables show it: long values (an arm schedule) abridged to
     their size and a digest (the full value is in results.csv)."""
-    text = _key_value(v)
+    text = cell_text(v)
     if len(text) <= 40:
         return text
     size = f"{len(v)} entries " if isinstance(v, (list, tuple)) else ""
@@ -151,7 +140,7 @@ def write_report(study: Study, out: Path, rows: list[dict[str, Any]]) -> None:
         w.writerow(
             [
                 name,
-                *(_key_value(v) for _, v in cell),
+                *(cell_text(v) for _, v in cell),
                 *(str(st[c]) if isinstance(st[c], int) else repr(float(st[c])) for c in STAT_COLUMNS),
             ]
         )
@@ -170,7 +159,7 @@ def write_report(study: Study, out: Path, rows: list[dict[str, Any]]) -> None:
         "",
     ]
     if study.fixed:
-        lines += ["Fixed: " + ", ".join(f"`{k} = {_key_value(v)}`" for k, v in study.fixed) + ".", ""]
+        lines += ["Fixed: " + ", ".join(f"`{k} = {cell_text(v)}`" for k, v in study.fixed) + ".", ""]
     lines += [
         "Success: the goal reached with no safety violation; the interval is the 95 % Wilson score "
         "interval. Clearance: the run's minimum of centre distance minus both radii (m); mean, "
@@ -206,7 +195,7 @@ def write_report(study: Study, out: Path, rows: list[dict[str, Any]]) -> None:
             match = [
                 (n, c, s)
                 for n, c, s in stats
-                if n == ref.scenario and all(_key_value(dict(c)[k]) == _key_value(v) for k, v in ref.where)
+                if n == ref.scenario and all(cell_text(dict(c)[k]) == cell_text(v) for k, v in ref.where)
             ]
             st = match[0][2] if len(match) == 1 else None
             rv = ref.values
