@@ -144,9 +144,12 @@ def test_a_local_ray_gives_the_same_results(tiny_local: Path, tmp_path: Path) ->
     assert ray_rows == local_rows
 
 
-def test_ray_in_process_with_an_existing_local_instance(tiny_local: Path, tmp_path: Path) -> None:
+def test_ray_in_process_with_an_existing_local_instance(
+    tiny_local: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """ray.init(num_cpus=2) first, then the study joins that instance (the test's own Ray)."""
     ray = pytest.importorskip("ray")
+    monkeypatch.setenv("RAY_worker_niceness", "0")  # as a study's own local Ray (twin/study.py)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         study = load_study(_write(tmp_path / "tiny.toml", TINY), seeds=1)
@@ -415,3 +418,26 @@ def test_twin_plot_on_a_study_run_and_on_bad_input(tiny_local: Path, tmp_path: P
     res = run_twin("plot", str(tmp_path / "nothing"))
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert not (tmp_path / "nothing").exists()
+
+
+def test_record_keeps_one_recording_per_run(tmp_path: Path) -> None:
+    """--record (here run_study(record=True)): each run's recording.rrd, readable by Rerun's own
+    reader, with as many vehicle poses as the run's time series has rows."""
+    from rerun.chunk import RrdReader
+
+    text = TINY.replace("seeds = 2", "seeds = [1000]").replace(
+        "scenario.duration_s = 14.0", "scenario.duration_s = 3.0"
+    )
+    text = text.replace("controller.qu = [[0.1, 0.1], [1.0, 1.0]]\n", "").replace(
+        "controller.use_prior = [true, false]", "controller.use_prior = [true]"
+    )
+    study = load_study(_write(tmp_path / "rec.toml", text))
+    outcome = run_study(study, tmp_path / "out", workers=1, record=True)
+    assert (outcome.total, outcome.failed) == (1, 0)
+    run = tmp_path / "out" / "runs" / "paper_curve_1obs.use_prior=true.seed1000"
+    n_rows = len((run / "timeseries.csv").read_text().splitlines()) - 1
+    poses = sum(
+        c.num_rows for c in RrdReader(str(run / "recording.rrd")).stream().to_chunks()
+        if str(c.entity_path).lstrip("/") == "world/vehicle" and not c.is_static
+    )  # fmt: skip
+    assert n_rows == 16 and poses == n_rows  # t = 0, 0.2, ..., 3.0 s

@@ -23,7 +23,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from twin.outputs import summary_text, timeseries_text, write_atomic
+from twin.outputs import summary_text, terminal_bar, timeseries_text, write_atomic
 from twin.scenario import ScenarioError, load_scenario
 
 
@@ -65,9 +65,7 @@ class _SimProgress:
     """tqdm's bar over simulated seconds, fed by the loop's ``progress(t, duration)`` callback."""
 
     def __init__(self, duration_s: float) -> None:
-        from tqdm import tqdm
-
-        self.bar = tqdm(total=round(duration_s), unit="sim s", dynamic_ncols=True, leave=True)
+        self.bar = terminal_bar(round(duration_s), "sim s")
 
     def __call__(self, t: float, duration: float) -> None:
         self.bar.update(max(0, round(t) - self.bar.n))

@@ -9,9 +9,12 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
+import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -50,3 +53,21 @@ def write_atomic(path: Path, data: str | bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def terminal_bar(total: float, unit: str, desc: str | None = None, initial: float = 0) -> Any:
+    """tqdm's progress bar on stderr, sized to the terminal (80 x 24 where the terminal reports
+    no size, e.g. a fresh pseudo-terminal: tqdm hides a bar outside a 0-line screen)."""
+    from tqdm import tqdm
+
+    size = shutil.get_terminal_size((80, 24))
+    return tqdm(
+        total=total,
+        initial=initial,
+        unit=unit,
+        desc=desc,
+        ncols=size.columns or 80,
+        nrows=size.lines or 24,
+        file=sys.stderr,
+        leave=True,
+    )

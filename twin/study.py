@@ -59,7 +59,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from twin.outputs import summary_text, timeseries_text, write_atomic
+from twin.outputs import summary_text, terminal_bar, timeseries_text, write_atomic
 from twin.scenario import ScenarioError, load_scenario, scenario_from_text
 
 DEFAULT_FIRST_SEED = 1000
@@ -593,8 +593,11 @@ def prepare_out(study: Study, out: Path) -> None:
             )
     elif out.is_dir() and any(out.iterdir()):
         raise ScenarioError(f"--out {out}: is not empty and holds no study; use an empty or new directory")
-    out.mkdir(parents=True, exist_ok=True)
-    write_atomic(pin, json.dumps({"source": study.source, "identity": study.identity()}, indent=1) + "\n")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        write_atomic(pin, json.dumps({"source": study.source, "identity": study.identity()}, indent=1) + "\n")
+    except OSError as exc:
+        raise ScenarioError(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
 
 
 def run_study(
@@ -632,11 +635,7 @@ def run_study(
     failed = sum((out / "runs" / j.run_id / "error.json").is_file() for j in jobs)
     bar = None
     if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(
-            total=len(jobs), initial=len(jobs) - len(todo), unit="run", desc=study.name, dynamic_ncols=True
-        )
+        bar = terminal_bar(len(jobs), "run", study.name, initial=len(jobs) - len(todo))
         bar.set_postfix(failed=failed)
     counts = {"ran": 0, "failed": failed}
 

@@ -268,6 +268,13 @@ def run_tracking(run_dir: Path) -> list[dict[str, float]]:
     return out
 
 
+def _median(values: list[float]) -> float:
+    """The median of the finite values (nan when there are none, e.g. no track ever started)."""
+    a = np.asarray(values, dtype=float)
+    a = a[np.isfinite(a)]
+    return float(np.median(a)) if a.size else math.nan
+
+
 TRACKING_KEYS = ("seen_m", "seen_after_start_s", "r_th_at_closest_m", "r_th_max_m", "blind_near_s")
 
 
@@ -280,7 +287,7 @@ def _tracking_lines(out: Path, groups: list[tuple[str, tuple, list[dict]]]) -> l
         ]
         if not per:
             continue
-        med = {k: float(np.nanmedian([o[k] for o in per])) if per else math.nan for k in TRACKING_KEYS}
+        med = {k: _median([o[k] for o in per]) for k in TRACKING_KEYS}
         lines.append(
             f"| {name} | {_cell_label(cell)} | {len(per)} | {_f(med['seen_m'], 2)} | "
             f"{_f(med['seen_after_start_s'], 1)} | {_f(med['r_th_at_closest_m'], 2)} | "
