@@ -30,7 +30,9 @@ def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
     denom = 1.0 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # Clamped so that lo <= p <= hi holds in floating point too (at k = 0 and k = n the bounds
+    # equal p only up to rounding).
+    return min(max(0.0, centre - half), p), max(min(1.0, centre + half), p)
 
 
 def _num(v: Any) -> float:
