@@ -25,18 +25,18 @@ from twin.study import TIMING_COLUMNS, load_study, read_results, run_study
 STUDIES = sorted((ROOT / "scenarios" / "studies").glob("*.toml"))
 SCENARIO = (ROOT / "scenarios" / "paper_curve_1obs.toml").as_posix()
 
-# 2 x 2 grid x 2 seeds on a shortened scenario with the ideal sensors: 8 runs of 14 s.
+# 2 x 2 grid x 2 seeds on a shortened scenario with the ideal sensors: 8 runs of 8 s.
 TINY = f"""
 [study]
 name = "tiny"
-description = "2 x 2 grid, 2 seeds, 14 s runs"
+description = "2 x 2 grid, 2 seeds, 8 s runs"
 scenarios = ["{SCENARIO}"]
 seeds = 2
 
 [fixed]
 sensors.camera.mode = "ideal"
 sensors.sonar.mode = "ideal"
-scenario.duration_s = 14.0
+scenario.duration_s = 8.0
 
 [grid]
 controller.use_prior = [true, false]
@@ -78,7 +78,7 @@ def test_a_study_writes_one_row_per_run_with_every_summary_field(tiny_local: Pat
         # Every summary field flattened, same values.
         assert float(r["cross_track_m.mean"]) == summary["cross_track_m"]["mean"]
         assert int(r["sensors.sonar.scans"]) == summary["sensors"]["sonar"]["scans"]
-        assert float(r["sim_s"]) == pytest.approx(14.0, abs=0.01)
+        assert float(r["sim_s"]) == pytest.approx(8.0, abs=0.01)
         assert (tiny_local / "runs" / r["run_id"] / "timeseries.csv").is_file()
         assert not (tiny_local / "runs" / r["run_id"] / "recording.rrd").exists()  # off in studies
     # A heavier input weight is a different run; another seed is a different run.
@@ -426,7 +426,7 @@ def test_record_keeps_one_recording_per_run(tmp_path: Path) -> None:
     from rerun.chunk import RrdReader
 
     text = TINY.replace("seeds = 2", "seeds = [1000]").replace(
-        "scenario.duration_s = 14.0", "scenario.duration_s = 3.0"
+        "scenario.duration_s = 8.0", "scenario.duration_s = 3.0"
     )
     text = text.replace("controller.qu = [[0.1, 0.1], [1.0, 1.0]]\n", "").replace(
         "controller.use_prior = [true, false]", "controller.use_prior = [true]"
