@@ -698,8 +698,11 @@ def collect_rows(study: Study, out: Path) -> list[dict[str, Any]]:
             summary = json.loads((d / "summary.json").read_text(encoding="utf-8"))
             row["status"], row["error"] = "ok", None
             for k, v in _flat_summary(summary).items():
-                if k not in ("scenario", "seed"):
-                    row[k] = v
+                if k in ("scenario", "seed"):
+                    continue
+                # A summary field named like a grid key (sensors.sonar.scan_period_s: the period the
+                # sonar really has, the step being whole) keeps the grid's column; it gets its own.
+                row[f"summary.{k}" if k in row else k] = v
         elif (d / "error.json").is_file():
             err = json.loads((d / "error.json").read_text(encoding="utf-8"))
             row["status"], row["error"] = "failed", err.get("error", "")
