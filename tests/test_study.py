@@ -428,13 +428,21 @@ def test_record_keeps_one_recording_per_run(tmp_path: Path) -> None:
     text = TINY.replace("seeds = 2", "seeds = [1000]").replace(
         "scenario.duration_s = 8.0", "scenario.duration_s = 3.0"
     )
+    # A grid key that is also a summary field: the grid keeps its column, the summary's value
+    # (the period the ideal sonar really had) gets its own.
     text = text.replace("controller.qu = [[0.1, 0.1], [1.0, 1.0]]\n", "").replace(
-        "controller.use_prior = [true, false]", "controller.use_prior = [true]"
+        "controller.use_prior = [true, false]", "sensors.sonar.scan_period_s = [1.0]"
     )
     study = load_study(_write(tmp_path / "rec.toml", text))
     outcome = run_study(study, tmp_path / "out", workers=1, record=True)
     assert (outcome.total, outcome.failed) == (1, 0)
-    run = tmp_path / "out" / "runs" / "paper_curve_1obs.use_prior=true.seed1000"
+    (row,) = read_results(tmp_path / "out" / "results.csv")
+    assert (
+        row["sensors.sonar.scan_period_s"] == "1.0"
+        and float(row["summary.sensors.sonar.scan_period_s"]) == 1.0
+    )
+    assert int(row["sensors.sonar.scans"]) == 3  # at 1, 2 and 3 s
+    run = tmp_path / "out" / "runs" / "paper_curve_1obs.scan_period_s=1.seed1000"
     n_rows = len((run / "timeseries.csv").read_text().splitlines()) - 1
     poses = sum(
         c.num_rows for c in RrdReader(str(run / "recording.rrd")).stream().to_chunks()
