@@ -110,6 +110,7 @@ class Study:
     reference_label: str = "reference"
     references: tuple[Reference, ...] = ()
     hashes: tuple[str, ...] = field(default=(), compare=False)
+    scenario_refs: tuple[str, ...] = ()  # the scenarios as the study file names them
 
     @property
     def grid_keys(self) -> list[str]:
@@ -159,8 +160,10 @@ class Study:
         return {
             "format": STUDY_FORMAT,
             "name": self.name,
+            # As the study file names them (relative to it) and their contents: a project moved
+            # or checked out elsewhere resumes its studies.
             "scenarios": [
-                {"file": str(p), "sha256": h} for p, h in zip(self.scenario_files, self.hashes, strict=True)
+                {"file": f, "sha256": h} for f, h in zip(self.scenario_refs, self.hashes, strict=True)
             ],
             "fixed": [[k, v] for k, v in self.fixed],
             "grid": [[k, list(v)] for k, v in self.grid],
@@ -399,6 +402,7 @@ def load_study(path: str | Path, seeds: int | None = None) -> Study:
         reference_label=label,
         references=tuple(refs),
         hashes=tuple(hashes),
+        scenario_refs=tuple(files),
     )
 
 
