@@ -67,7 +67,7 @@ DEFAULT_FIRST_SEED = 1000
 # the same job and are left out when results are compared.
 TIMING_COLUMNS = ("wall_s", "realtime_factor", "nmpc_ms.median", "nmpc_ms.p95", "nmpc_ms.max")
 STUDY_FORMAT = 1
-_REF_FIELDS = ("success_rate", "clearance_m", "travelled_m", "cross_track_m")
+_REF_FIELDS = ("success_rate", "clearance_m", "travelled_m")  # what the reference table shows
 
 
 # ------------------------------------------------------------------------------------ the file
