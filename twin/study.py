@@ -60,7 +60,7 @@ from pathlib import Path
 from typing import Any
 
 from twin.outputs import summary_text, terminal_bar, timeseries_text, write_atomic
-from twin.scenario import ScenarioError, load_scenario, scenario_from_text
+from twin.scenario import ScenarioError, _fail, load_scenario, scenario_from_text
 
 DEFAULT_FIRST_SEED = 1000
 # Summary fields that measure the machine, not the method: they differ between two runs of
@@ -170,13 +170,9 @@ class Study:
         }
 
 
-def _fail(src: str, key: str, value: Any, allowed: str) -> ScenarioError:
-    shown = repr(value) if isinstance(value, str) else value
-    return ScenarioError(f"{src}: {key} = {shown}: {allowed}")
-
-
 def _flatten(table: dict, prefix: str = "") -> dict[str, Any]:
-    """TOML's dotted keys nest (``sensors.camera.mode``); flatten back to dotted names."""
+    """Nested tables as dotted names: TOML's dotted keys nest (``sensors.camera.mode``), and so
+    does a summary (``cross_track_m.mean``)."""
     out: dict[str, Any] = {}
     for k, v in table.items():
         name = f"{prefix}{k}"
@@ -522,14 +518,20 @@ class RayMissing(ScenarioError):
     """``--ray`` without Ray installed."""
 
 
-def _ray(jobs: list[Job], address: str | None, workers: int, on_result: Callable[[dict], None]) -> int:
-    """Run on Ray; returns the number of jobs lost to dead workers (rerun by the next start)."""
+def _import_ray() -> Any:
+    """Ray, or RayMissing with the line saying how to install it."""
     try:
         import ray
     except ImportError:
         raise RayMissing(
             "--ray: Ray is not installed; install it with: pip install -e '.[cluster]'"
         ) from None
+    return ray
+
+
+def _ray(jobs: list[Job], address: str | None, workers: int, on_result: Callable[[dict], None]) -> int:
+    """Run on Ray; returns the number of jobs lost to dead workers (rerun by the next start)."""
+    ray = _import_ray()
     started_here = not ray.is_initialized()
     if started_here:
         kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
@@ -624,12 +626,7 @@ def run_study(
     jobs = study.jobs(record)
     use_ray = ray_address is not False
     if use_ray:
-        try:
-            import ray  # noqa: F401  (checked before anything is written)
-        except ImportError:
-            raise RayMissing(
-                "--ray: Ray is not installed; install it with: pip install -e '.[cluster]'"
-            ) from None
+        _import_ray()  # checked before anything is written
     prepare_out(study, out)
     _clean_temporaries(out)
     # Seed-major order: a study stopped part-way has the same seeds done in every cell, so its
@@ -668,16 +665,6 @@ def run_study(
 
 
 # ------------------------------------------------------------------------------------ results
-def _flat_summary(summary: dict, prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in summary.items():
-        if isinstance(v, dict):
-            out.update(_flat_summary(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def cell_text(v: Any) -> str:
     """A value as results.csv writes it (also the key that groups rows into cells)."""
     if v is None:
@@ -701,7 +688,7 @@ def collect_rows(study: Study, out: Path) -> list[dict[str, Any]]:
         if (d / "summary.json").is_file():
             summary = json.loads((d / "summary.json").read_text(encoding="utf-8"))
             row["status"], row["error"] = "ok", None
-            for k, v in _flat_summary(summary).items():
+            for k, v in _flatten(summary).items():
                 if k in ("scenario", "seed"):
                     continue
                 # A summary field named like a grid key (sensors.sonar.scan_period_s: the period the
