@@ -13,9 +13,9 @@ from twin.loop import ClosedLoop, timeseries_columns
 from twin.scenario import load_scenario
 
 SUMMARY_KEYS = {
-    "success", "reached_goal", "collisions", "contacts", "clearance_m", "travelled_m", "path_length_m",
-    "cross_track_m", "nmpc_ms", "nmpc_failures", "sim_s", "wall_s", "realtime_factor", "seed", "scenario",
-    "sensors",
+    "success", "reached_goal", "status", "diverged_at_s", "divergence", "collisions", "contacts",
+    "clearance_m", "travelled_m", "path_length_m", "cross_track_m", "nmpc_ms", "nmpc_failures", "sim_s",
+    "wall_s", "realtime_factor", "seed", "scenario", "sensors",
 }  # fmt: skip
 WALL_KEYS = {"wall_s", "realtime_factor", "nmpc_ms"}
 

@@ -27,7 +27,7 @@ from controllers.tracking import ObstacleTracker, TrackingConfig
 from twin.metrics import SafetyMonitor, stats
 from twin.scenario import Scenario
 from twin.sensing import ObstacleSensing, PoseSensing
-from twin.sim import Twin
+from twin.sim import PhysicsDiverged, Twin
 from twin.world import ARM_ACTUATORS
 
 if TYPE_CHECKING:  # rerun is imported only when a run records
@@ -147,7 +147,9 @@ class ClosedLoop:
         self, progress: Callable[[float, float], None] | None = None, recorder: Recorder | None = None
     ) -> RunResult:
         """Run to the goal or the scenario's duration; ``progress(t, duration)`` is called each
-        simulated second; a ``recorder`` (twin/recording.py) gets the scene, frames and plots."""
+        simulated second; a ``recorder`` (twin/recording.py) gets the scene, frames and plots.
+        A physics divergence (twin.sim.PhysicsDiverged) ends the run early with a normal result:
+        summary status "diverged" (never a success), the time series up to it."""
         if self._ran:
             raise RuntimeError("a ClosedLoop runs once: make a new one for another run")
         self._ran = True
@@ -208,6 +210,7 @@ class ClosedLoop:
         travelled = 0.0
         prev_xy = tuple(tw.truth()[:2])
         reached = False
+        diverged: PhysicsDiverged | None = None
         last_clear = np.full(n_obs, np.nan)
         columns = timeseries_columns(n_obs)
         schedule = [(e.t_s, e.joints()) for e in sc.manipulator.schedule]
@@ -313,13 +316,22 @@ class ClosedLoop:
                 progress(t, sc.scenario.duration_s)
                 next_progress += 1.0
             if k < n_total:
-                tw.step()
+                try:
+                    tw.step()
+                except PhysicsDiverged as exc:  # the run ends here, with what it has so far
+                    diverged = exc
+                    break
 
         wall = time.perf_counter() - wall0
-        sim = tw.time
+        # MuJoCo may have reset the data (time back to 0): the run lasted until the divergence.
+        sim = tw.time if diverged is None else diverged.time_s
+        reached = reached and diverged is None
         summary = {
             "success": bool(reached and monitor.collisions == 0),
             "reached_goal": bool(reached),
+            "status": "completed" if diverged is None else "diverged",
+            "diverged_at_s": None if diverged is None else float(diverged.time_s),
+            "divergence": None if diverged is None else diverged.reason,
             "collisions": int(monitor.collisions),
             "contacts": int(tw.contact_counts["obstacles"] + tw.contact_counts["walls"]),
             "clearance_m": float(monitor.min_clearance_m) if n_obs else None,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import math
 
 import mujoco
@@ -18,6 +19,59 @@ _NONE, _VEHICLE, _WALL, _OBSTACLE = 0, 1, 2, 3
 # contacts chatter while one body pushes another, and a hull driven into a wall at 0.33 m/s
 # rebounds and touches again 0.27 s later (measured).
 CONTACT_GAP_S = 1.0
+
+# Divergence bounds on the vehicle's velocity, checked after every physics step (Twin.step): far
+# beyond anything a vehicle in a pool does (it swims at < 1 m/s, < 2 rad/s), far below MuJoCo's
+# own "huge value" check (1e10), so a blow-up is caught within a few steps of leaving the
+# physical range, before MuJoCo resets the data.
+DIVERGED_SPEED_MPS = 50.0  # planar speed
+DIVERGED_YAW_RATE_RAD_S = 100.0
+_SPEED_SQ = DIVERGED_SPEED_MPS**2
+
+_BAD = tuple(
+    int(w)
+    for w in (
+        mujoco.mjtWarning.mjWARN_BADQPOS,
+        mujoco.mjtWarning.mjWARN_BADQVEL,
+        mujoco.mjtWarning.mjWARN_BADQACC,
+    )
+)
+
+# MuJoCo's default warning handler prints to stdout and appends to MUJOCO_LOG.TXT in the working
+# directory. Ours keeps the latest messages for reporting (PhysicsDiverged.reason,
+# mujoco_messages()) and prints and writes nothing. Installed at import, so in every process that
+# builds or steps a model: the twin package's __init__ imports this module, and so does every
+# study worker.
+_MESSAGES: collections.deque[str] = collections.deque(maxlen=16)
+
+
+def _keep_warning(message: str) -> None:
+    _MESSAGES.append(str(message))
+
+
+mujoco.set_mju_user_warning(_keep_warning)
+
+
+def mujoco_messages() -> list[str]:
+    """MuJoCo's latest warning messages in this process, oldest first (at most 16)."""
+    return list(_MESSAGES)
+
+
+class PhysicsDiverged(RuntimeError):
+    """The physics went unstable in Twin.step.
+
+    Attributes:
+        time_s: the simulated time (s) at which it happened, before MuJoCo reset its data.
+        reason: one line: MuJoCo's warning, or the vehicle state that left the bounds.
+    """
+
+    def __init__(self, time_s: float, reason: str) -> None:
+        super().__init__(f"the physics diverged at t = {time_s:.4f} s: {reason}")
+        self.time_s = float(time_s)
+        self.reason = reason
+
+    def __reduce__(self) -> tuple:  # picklable (a study worker's exception crosses processes)
+        return (type(self), (self.time_s, self.reason))
 
 
 class Twin:
@@ -88,6 +142,8 @@ class Twin:
         self._last_touch: dict[tuple[int, int], float] = {}
         self.contact_counts = {"obstacles": 0, "walls": 0}
         self.contacts_per_obstacle = [0] * len(self.obstacles)
+        # A view into data's bad-acceleration counter (mj_resetData zeroes it), read every step.
+        self._bad_acc = self.data.warning[_BAD[2]]
         self._sync_obstacles()
         mujoco.mj_forward(self.model, self.data)
 
@@ -125,7 +181,11 @@ class Twin:
 
     # ---------------------------------------------------------------- stepping
     def advance(self, seconds: float) -> None:
-        """Integrate the physics for ``seconds`` (s), rounded to whole time steps."""
+        """Integrate the physics for ``seconds`` (s), rounded to whole time steps.
+
+        Raises:
+            PhysicsDiverged: see :meth:`step`.
+        """
         if not (seconds >= 0.0 and math.isfinite(seconds)):
             raise ValueError(f"advance: seconds = {seconds}: must be finite and >= 0")
         n = round(seconds / self.model.opt.timestep)
@@ -133,12 +193,20 @@ class Twin:
             self.step()
 
     def step(self) -> None:
-        """One physics step: fluid forces are applied, MuJoCo steps, obstacles move on."""
+        """One physics step: fluid forces are applied, MuJoCo steps, obstacles move on.
+
+        Raises:
+            PhysicsDiverged: MuJoCo found a NaN, infinite or huge (> 1e10) acceleration and
+                reset its data (time back to 0), or the vehicle's velocity left the DIVERGED_*
+                bounds. The twin is then unusable until :meth:`reset`: a further step raises
+                again or runs on from MuJoCo's reset state.
+        """
         d = self.data
         qpos, qvel, qacc, qfrc = d.qpos, d.qvel, d.qacc, d.qfrc_applied
         dx, dy, dyaw = self._dof
+        t = d.time
         fx, fy, mz = self.fluid.world_force(
-            d.time,
+            t,
             qpos[self._qadr[2]],
             qvel[dx],
             qvel[dy],
@@ -150,11 +218,40 @@ class Twin:
         )
         qfrc[dx], qfrc[dy], qfrc[dyaw] = fx, fy, mz
         mujoco.mj_step(self.model, d)
+        # Cheap (~1 us): MuJoCo's bad-acceleration counter (a NaN or huge acceleration comes before
+        # any bad velocity or position; then MuJoCo has reset the data) and the vehicle's
+        # velocity (a NaN anywhere in the tree reaches it through the mass matrix). The position
+        # is not checked: it integrates the checked velocity.
+        xd, yd, r = qvel[dx], qvel[dy], qvel[dyaw]
+        if self._bad_acc.number or not (
+            xd * xd + yd * yd <= _SPEED_SQ and -DIVERGED_YAW_RATE_RAD_S <= r <= DIVERGED_YAW_RATE_RAD_S
+        ):
+            raise self._divergence(t)
         if d.ncon or self._active_pairs:
             self._count_contacts()
         if self.obstacles:
             # Positions for the new time: what obstacle_states() reports and the next step uses.
             self._sync_obstacles()
+
+    def _divergence(self, t_before: float) -> PhysicsDiverged:
+        """What went wrong in the step that started at ``t_before`` (s)."""
+        d, m = self.data, self.model
+        bad = [i for i in _BAD if d.warning[i].number]
+        if bad:  # MuJoCo reset the data: its warning says why
+            dof = int(d.warning[bad[-1]].lastinfo)
+            text = mujoco.mju_warningText(bad[-1], dof)
+            if _MESSAGES and _MESSAGES[-1].startswith(text):  # the same, with "Time = ..."
+                text = _MESSAGES[-1]
+            if 0 <= dof < m.nv:
+                text += f" (DOF {dof} is joint {m.joint(int(m.dof_jntid[dof])).name})"
+            return PhysicsDiverged(t_before, "MuJoCo: " + " ".join(text.split()))
+        x, y, psi, u, v, r = self.truth()
+        return PhysicsDiverged(
+            float(d.time),
+            f"the vehicle's velocity left the bounds: speed = {math.hypot(u, v):.4g} m/s, "
+            f"yaw rate = {r:.4g} rad/s (limits {DIVERGED_SPEED_MPS:g} m/s, "
+            f"{DIVERGED_YAW_RATE_RAD_S:g} rad/s) at x = {x:.4g} m, y = {y:.4g} m",
+        )
 
     def _sync_obstacles(self) -> None:
         d = self.data
