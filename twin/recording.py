@@ -41,6 +41,10 @@ from twin.world import ARM_ACTUATORS, VEHICLE_PREFIX, WALL_NAMES
 APPLICATION_ID = "ubvms_twin"
 DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"  # where a plain `rerun` listens
 FLUSH_TIMEOUT_S = 30.0
+VIEWER_CHECK_TIMEOUT_S = 3.0  # check_viewer: how long a viewer has to answer before a run starts
+VIEWER_SCHEMES = {"rerun+http": False, "rerun+https": True, "rerun": True}  # scheme -> TLS
+# The gRPC method rr.GrpcSink streams a recording with (Rerun's message proxy).
+WRITE_MESSAGES = "/rerun.sdk_comms.v1alpha1.MessageProxyService/WriteMessages"
 TIMELINE = "sim_time"
 ARM_BODIES = ("arm_base", "upper_arm", "forearm", "wrist")
 CIRCLE_SEGMENTS = 48
@@ -344,32 +348,51 @@ class Recorder:
             self.rec.disconnect()
 
 
-def viewer_address(url: str) -> tuple[str, int]:
-    """(host, port) of a Rerun gRPC URL such as rerun+http://127.0.0.1:9876/proxy.
+def viewer_address(url: str) -> tuple[str, int, bool]:
+    """(host, port, tls) of a Rerun viewer's gRPC URL such as rerun+http://127.0.0.1:9876/proxy.
+
+    The schemes are Rerun's: ``rerun+http`` (cleartext), ``rerun+https`` and ``rerun`` (TLS); the
+    path is the message proxy's, ``/proxy`` (what ``rr.GrpcSink`` accepts).
 
     Raises:
-        ValueError: not a URL with a host and a port.
+        ValueError: not such a URL with a host and a port; the message names --connect and url.
     """
     from urllib.parse import urlsplit
 
-    parts = urlsplit(url)
-    if not parts.scheme.startswith("rerun") or not parts.hostname or parts.port is None:
-        raise ValueError(f"--connect {url}: expected a Rerun gRPC URL like {DEFAULT_VIEWER_URL}")
-    return parts.hostname, parts.port
+    bad = f"--connect {url}: expected a Rerun gRPC URL like {DEFAULT_VIEWER_URL}"
+    try:
+        parts = urlsplit(url)
+        host, port = parts.hostname, parts.port  # .port raises ValueError on a bad or out-of-range port
+    except ValueError:
+        raise ValueError(bad) from None
+    if parts.scheme not in VIEWER_SCHEMES or not host or not port or parts.path.rstrip("/") != "/proxy":
+        raise ValueError(bad)
+    return host, port, VIEWER_SCHEMES[parts.scheme]
 
 
-def check_viewer(url: str, timeout_s: float = 2.0) -> None:
-    """Fail early, before a run starts, when nothing listens at the viewer's address.
+def check_viewer(url: str, timeout_s: float = VIEWER_CHECK_TIMEOUT_S) -> None:
+    """Fail early, before a run starts, unless a Rerun viewer answers at url within timeout_s.
+
+    "Answers" means: it accepts the connection, speaks HTTP/2 (gRPC's transport) and serves an
+    empty call of the message proxy's WriteMessages (what ``rr.GrpcSink`` streams with) with
+    ``grpc-status 0`` (see twin/grpc_probe.py). Anything else that listens there (a web server, a
+    silent socket, another gRPC service) would otherwise pass a TCP check and leave the run
+    waiting at the final flush.
 
     Raises:
-        ValueError: a malformed URL, or no viewer listening there.
+        ValueError: a malformed URL, nothing listening there, or something listening that does
+            not answer as a Rerun viewer; one line naming --connect and url.
     """
-    import socket
+    from twin.grpc_probe import NoAnswer, WrongAnswer, grpc_call
 
-    host, port = viewer_address(url)
+    host, port, tls = viewer_address(url)
+    what = "something listens there but does not answer as a Rerun viewer (gRPC over HTTP/2)"
     try:
-        with socket.create_connection((host, port), timeout=timeout_s):
-            pass
+        grpc_call(host, port, WRITE_MESSAGES, timeout_s, tls=tls)
+    except NoAnswer:
+        raise ValueError(f"--connect {url}: {what} within {timeout_s:g} s") from None
+    except WrongAnswer as exc:
+        raise ValueError(f"--connect {url}: {what}: {exc}") from None
     except OSError:
         raise ValueError(
             f"--connect {url}: no Rerun viewer is listening there (start one with `rerun`)"
