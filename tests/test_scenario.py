@@ -89,7 +89,7 @@ def test_obstacle_counts_in_paper_curves(count: int) -> None:
 
 
 def test_defaults_are_the_paper_values() -> None:
-    sc = scenario_from_dict({"scenario": {}})
+    sc = scenario_from_dict({"scenario": {"name": "t"}})
     assert (sc.vehicle.m11, sc.vehicle.m22, sc.vehicle.m33) == (57.5, 61.3, 1.15)
     assert (sc.vehicle.d11, sc.vehicle.d22, sc.vehicle.d33) == (53.0, 58.0, 3.1)
     assert sc.disturbance.amplitude == (0.5, 0.4, 0.3)
@@ -159,7 +159,7 @@ BAD = [
     Bad("negative_int_ge0", BASE + "seed = -1\n", "scenario.seed", "-1", "must be >= 0"),
     Bad("zero_gt0", BASE + "duration_s = 0\n", "scenario.duration_s", "0", "must be > 0"),
     Bad("below_min", BASE + "[pool]\ndepth_m = 0.5\n", "pool.depth_m", "0.5", "must be >= 1"),
-    Bad("array_element_range", BASE + "[pool]\nsize_m = [8.0, 1.0]\n", "pool.size_m", "[8.0, 1.0]", "> 1.5"),
+    Bad("array_element_range", BASE + "[pool]\nsize_m = [8.0, 1.0]\n", "pool.size_m[1]", "1.0", "> 1.5"),
     Bad(
         "wrong_array_length",
         BASE + "[pool]\ncenter_m = [1, 2, 3]\n",
@@ -271,9 +271,9 @@ BAD = [
     Bad(
         "missing_scenario_table",
         "[vehicle]\nd11 = 1.0\n",
-        "scenario",
+        "scenario.name",
         None,
-        "a [scenario] table with at least name is required",
+        "needs a [scenario] table with its name",
     ),
     Bad(
         "override_without_dot",
@@ -429,7 +429,7 @@ def test_invalid_toml_message_gives_the_line(tmp_path: Path) -> None:
 def test_unreadable_file_is_a_scenario_error(tmp_path: Path) -> None:
     with pytest.raises(ScenarioError) as info:
         load_scenario(tmp_path)  # a directory
-    assert_one_line_message(info.value, tmp_path, None, None, "cannot read")
+    assert_one_line_message(info.value, tmp_path, None, None, "is a directory")
 
 
 def test_file_is_not_utf8(tmp_path: Path) -> None:
@@ -437,18 +437,15 @@ def test_file_is_not_utf8(tmp_path: Path) -> None:
     path.write_bytes(b'[scenario]\nname = "caf\xe9"\n')
     with pytest.raises(ScenarioError) as info:
         load_scenario(path)
-    assert_one_line_message(info.value, path, None, None, "cannot read")
+    assert_one_line_message(info.value, path, None, None, "is not UTF-8 text (byte 22: 0xe9)")
 
 
 @pytest.mark.parametrize(
     ("key", "value", "rigid"), [("m11", 50, "57.5"), ("m22", 50, "57.5"), ("m33", 0.001, "1.00466")]
 )
-def test_inertia_below_rigid_body_is_rejected_by_build_world(key: str, value: float, rigid: str) -> None:
-    from twin.world import build_world
-
-    sc = load_scenario(PAPER_1OBS, {f"vehicle.{key}": value})  # the loader only asks for > 0
+def test_inertia_below_rigid_body_is_rejected_at_load(key: str, value: float, rigid: str) -> None:
     with pytest.raises(ScenarioError) as info:
-        build_world(sc)
+        load_scenario(PAPER_1OBS, {f"vehicle.{key}": value})  # before any world is built
     assert_one_line_message(info.value, PAPER_1OBS, f"vehicle.{key}", f"{value:g}", "rigid-body value")
     assert rigid in str(info.value)
 
@@ -501,7 +498,8 @@ def test_string_overrides_are_parsed_as_toml() -> None:
 
 
 def test_string_override_that_is_not_toml_is_a_bare_string() -> None:
-    assert load_scenario(POOL_LINE, {"scenario.name": "my run"}).scenario.name == "my run"
+    assert load_scenario(POOL_LINE, {"scenario.name": "my-run.2"}).scenario.name == "my-run.2"
+    assert load_scenario(POOL_LINE, {"sensors.camera.mode": "rendered"}).sensors.camera.mode == "rendered"
 
 
 def test_python_overrides_are_accepted_directly() -> None:
@@ -561,8 +559,8 @@ def test_override_of_unknown_key_names_the_key(key: str) -> None:
 @example(x=math.inf, as_string=True)
 @example(x=-math.inf, as_string=False)
 def test_d11_override_is_taken_or_rejected(x: float, as_string: bool) -> None:
-    """vehicle.d11 = x is kept exactly iff x is finite and >= 0; otherwise only ScenarioError."""
-    valid = math.isfinite(x) and x >= 0
+    """vehicle.d11 = x is kept exactly iff x is in its range [0, 1000]; otherwise only ScenarioError."""
+    valid = math.isfinite(x) and 0 <= x <= 1000
     value: Any = repr(x) if as_string else x
     try:
         sc = load_scenario(PAPER_1OBS, {"vehicle.d11": value})

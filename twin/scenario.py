@@ -4,7 +4,9 @@ A scenario is one TOML file with the sections below (each optional except
 ``[scenario]``; every key has a default, documented on its field). Unknown
 sections or keys, wrong types and out-of-range values raise
 :class:`ScenarioError`, whose one-line message names the file, the key, the
-value and what is allowed.
+value and what is allowed. Every number has a bounded range and the rules over
+several keys are checked at load time, so the work of an accepted run is known
+before it starts (:func:`work_estimate`); :func:`settings_table` lists them all.
 
 Overrides use dotted keys, ``section.key=value`` (and ``obstacles.N.key`` for
 the N-th obstacle, counting from 0). A string value is read as a TOML value
@@ -16,6 +18,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import re
+import stat
 import tomllib
 import types
 import typing
@@ -48,18 +53,28 @@ class ScenarioError(ValueError):
     """A scenario file or override is invalid. The message is one line."""
 
 
+Bound = float | tuple[float, ...] | None
+
+
 def _f(
     default: Any,
     doc: str,
     *,
-    ge: float | None = None,
-    gt: float | None = None,
-    le: float | None = None,
+    ge: Bound = None,
+    gt: Bound = None,
+    le: Bound = None,
     choices: tuple[str, ...] | None = None,
     min_len: int | None = None,
+    max_len: int | None = None,
+    pattern: str | None = None,
     allow_inf: bool = False,
 ) -> Any:
-    """A dataclass field with its documentation and allowed range."""
+    """A dataclass field with its documentation and allowed range.
+
+    ``ge``, ``gt`` and ``le`` bound every number of the value; a tuple gives one bound per
+    element of a fixed-length array. ``max_len`` bounds an array's entries or a string's
+    characters; ``pattern`` is a regular expression a string must match in full.
+    """
     meta = {
         "doc": doc,
         "ge": ge,
@@ -67,6 +82,8 @@ def _f(
         "le": le,
         "choices": choices,
         "min_len": min_len,
+        "max_len": max_len,
+        "pattern": pattern,
         "allow_inf": allow_inf,
     }
     if isinstance(default, (list, dict)):
@@ -74,21 +91,42 @@ def _f(
     return field(default=default, metadata=meta)
 
 
+# Names that become file or entity paths (runs/<scenario name>, obstacles/<name>): letters,
+# digits, '.', '_' and '-', starting with a letter or digit, so none can climb out of runs/ or
+# hide as a dot file.
+SAFE_NAME = r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}"
+SEED_MAX = 2**32 - 1
+MAX_DURATION_S = 3600.0
+MAX_OBSTACLES = 10
+# max(m11, m22) / min(m11, m22): the anisotropic added mass is applied explicitly from the last
+# step's acceleration, which diverges at any time step beyond 2 (measured: 1.91 stable, 2.09 not).
+MAX_INERTIA_RATIO = 1.9
+MIN_SEGMENT_M = 0.01  # consecutive waypoints closer than this make a zero-length path segment
+MIN_PING_S = 0.001  # a scanning sonar pings at most 1000 times a simulated second
+# timeseries_columns (twin/loop.py): 30 base + 5 arm columns, 10 per obstacle (tests check this).
+_TIMESERIES_BASE_COLUMNS = 35
+_TIMESERIES_OBSTACLE_COLUMNS = 10
+
+
 @dataclass(frozen=True)
 class ScenarioMeta:
     """``[scenario]``: what the run is."""
 
-    name: str = _f("unnamed", "short name, used in outputs")
-    description: str = _f("", "free text")
-    seed: int = _f(0, "the one seed; every noisy component gets its own generator from it", ge=0)
-    duration_s: float = _f(120.0, "simulated time limit of a run (s)", gt=0.0)
+    name: str = _f(
+        "unnamed",
+        "short name, used in outputs (runs/<name>): 1-64 of A-Z a-z 0-9 . _ -, not starting with . _ -",
+        pattern=SAFE_NAME,
+    )
+    description: str = _f("", "free text, at most 4096 characters", max_len=4096)
+    seed: int = _f(0, "the one seed; every noisy component gets its own generator from it", ge=0, le=SEED_MAX)
+    duration_s: float = _f(120.0, "simulated time limit of a run (s)", gt=0.0, le=MAX_DURATION_S)
 
 
 @dataclass(frozen=True)
 class PhysicsConfig:
     """``[physics]``: the integrator."""
 
-    timestep_s: float = _f(0.002, "MuJoCo time step (s)", gt=0.0, le=0.01)
+    timestep_s: float = _f(0.002, "MuJoCo time step (s)", ge=0.0005, le=0.01)
     integrator: str = _f(
         "euler",
         "MuJoCo integrator: euler (fast; exact to < 1 mm for the stowed arm) or rk4 (2.5x slower; "
@@ -101,8 +139,10 @@ class PhysicsConfig:
 class PoolConfig:
     """``[pool]``: the tank the vehicle swims in (world frame, z up, floor at z = 0)."""
 
-    size_m: tuple[float, float] = _f((14.0, 10.0), "inner length along x and width along y (m)", gt=1.5)
-    center_m: tuple[float, float] = _f((3.5, 3.8), "centre of the floor (m)")
+    size_m: tuple[float, float] = _f(
+        (14.0, 10.0), "inner length along x and width along y (m)", gt=1.5, le=100.0
+    )
+    center_m: tuple[float, float] = _f((3.5, 3.8), "centre of the floor (m)", ge=-1000.0, le=1000.0)
     depth_m: float = _f(2.0, "water depth (m); the vehicle swims at half depth", ge=1.0, le=20.0)
 
 
@@ -110,26 +150,44 @@ class PoolConfig:
 class VehicleConfig:
     """``[vehicle]``: the plant. Defaults are the paper's (PAPER.md sections 1-2, SI units)."""
 
-    m11: float = _f(57.5, "surge inertia incl. added mass (kg); 55 vehicle + 2.5 arm", gt=0.0)
-    m22: float = _f(61.3, "sway inertia incl. added mass (kg)", gt=0.0)
-    m33: float = _f(1.15, "yaw inertia incl. added inertia (kg m^2)", gt=0.0)
-    d11: float = _f(53.0, "linear surge damping (N s/m)", ge=0.0)
-    d22: float = _f(58.0, "linear sway damping (N s/m)", ge=0.0)
-    d33: float = _f(3.1, "linear yaw damping (N m s/rad)", ge=0.0)
-    radius_m: float = _f(0.3, "radius for collision checks (m), paper section 4.1", gt=0.0)
+    m11: float = _f(
+        57.5,
+        "surge inertia incl. added mass (kg); 55 vehicle + 2.5 arm; at least the model's rigid mass",
+        gt=0.0,
+        le=1000.0,
+    )
+    m22: float = _f(
+        61.3, "sway inertia incl. added mass (kg); at least the model's rigid mass", gt=0.0, le=1000.0
+    )
+    m33: float = _f(
+        1.15,
+        "yaw inertia incl. added inertia (kg m^2); at least the model's rigid inertia",
+        gt=0.0,
+        le=100.0,
+    )
+    d11: float = _f(53.0, "linear surge damping (N s/m)", ge=0.0, le=1000.0)
+    d22: float = _f(58.0, "linear sway damping (N s/m)", ge=0.0, le=1000.0)
+    d33: float = _f(3.1, "linear yaw damping (N m s/rad)", ge=0.0, le=100.0)
+    radius_m: float = _f(0.3, "radius for collision checks (m), paper section 4.1", gt=0.0, le=2.0)
     initial_state: tuple[float, float, float, float, float, float] = _f(
-        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0), "[x m, y m, psi rad, u m/s, v m/s, r rad/s] at reset"
+        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+        "[x m, y m, psi rad, u m/s, v m/s, r rad/s] at reset; x, y inside the pool, |psi| <= 100, "
+        "|u|, |v| <= 2, |r| <= 2",
+        ge=(-1000.0, -1000.0, -100.0, -2.0, -2.0, -2.0),
+        le=(1000.0, 1000.0, 100.0, 2.0, 2.0, 2.0),
     )
     fin_gain_n_per_hz: float | None = _f(
-        None, "thrust per fin per Hz (N/Hz); unset = the model file's", gt=0.0
+        None, "thrust per fin per Hz (N/Hz); unset = the model file's", gt=0.0, le=100.0
     )
     fin_lever_arm_m: float | None = _f(
-        None, "effective lateral offset of fin thrust (m); unset = the model file's", gt=0.0
+        None, "effective lateral offset of fin thrust (m); unset = the model file's", gt=0.0, le=2.0
     )
     fin_time_constant_s: float | None = _f(
-        None, "first-order thrust build-up lag (s); unset = the model file's", gt=0.0
+        None, "first-order thrust build-up lag (s); unset = the model file's", ge=0.001, le=10.0
     )
-    fin_max_hz: float | None = _f(None, "fin frequency limit (Hz); unset = the model file's", gt=0.0)
+    fin_max_hz: float | None = _f(
+        None, "fin frequency limit (Hz); unset = the model file's", gt=0.0, le=100.0
+    )
 
 
 @dataclass(frozen=True)
@@ -139,9 +197,9 @@ class CurrentConfig:
     v_c(t) = velocity_mps + amplitude_mps * sin(2 pi t / period_s).
     """
 
-    velocity_mps: tuple[float, float] = _f((0.0, 0.0), "mean current (m/s, world x and y)")
-    amplitude_mps: tuple[float, float] = _f((0.0, 0.0), "amplitude of its oscillation (m/s)")
-    period_s: float = _f(120.0, "period of the oscillation (s)", gt=0.0)
+    velocity_mps: tuple[float, float] = _f((0.0, 0.0), "mean current (m/s, world x and y)", ge=-2.0, le=2.0)
+    amplitude_mps: tuple[float, float] = _f((0.0, 0.0), "amplitude of its oscillation (m/s)", ge=-2.0, le=2.0)
+    period_s: float = _f(120.0, "period of the oscillation (s)", ge=1.0, le=1e5)
 
 
 @dataclass(frozen=True)
@@ -153,16 +211,16 @@ class DisturbanceConfig:
 
     enabled: bool = _f(True, "switch the whole disturbance on or off")
     amplitude: tuple[float, float, float] = _f(
-        (0.5, 0.4, 0.3), "sinusoid amplitudes (N, N, N m): the paper's"
+        (0.5, 0.4, 0.3), "sinusoid amplitudes (N, N, N m): the paper's", ge=-100.0, le=100.0
     )
     frequency_rad_s: tuple[float, float, float] = _f(
-        (0.075, 0.075, 0.09), "sinusoid angular frequencies (rad/s): the paper's", ge=0.0
+        (0.075, 0.075, 0.09), "sinusoid angular frequencies (rad/s): the paper's", ge=0.0, le=100.0
     )
-    phase_rad: tuple[float, float, float] = _f((0.0, 0.0, 0.0), "sinusoid phases (rad)")
+    phase_rad: tuple[float, float, float] = _f((0.0, 0.0, 0.0), "sinusoid phases (rad)", ge=-100.0, le=100.0)
     random_std: tuple[float, float, float] = _f(
-        (0.0, 0.0, 0.0), "std of the band-limited random part (N, N, N m)", ge=0.0
+        (0.0, 0.0, 0.0), "std of the band-limited random part (N, N, N m)", ge=0.0, le=100.0
     )
-    random_bandwidth_hz: float = _f(0.1, "upper frequency of the random part (Hz)", gt=0.0)
+    random_bandwidth_hz: float = _f(0.1, "upper frequency of the random part (Hz)", gt=0.0, le=10.0)
 
 
 @dataclass(frozen=True)
@@ -170,32 +228,51 @@ class PathConfig:
     """``[path]``: the planner's waypoints (world frame)."""
 
     waypoints: tuple[tuple[float, float], ...] = _f(
-        ((0.0, 0.0), (2.0, 0.0)), "at least two [x, y] points (m)", min_len=2
+        ((0.0, 0.0), (2.0, 0.0)),
+        "2 to 1000 [x, y] points (m) inside the pool, consecutive points at least 0.01 m apart",
+        ge=-1000.0,
+        le=1000.0,
+        min_len=2,
+        max_len=1000,
     )
-    desired_speed_mps: float = _f(0.2, "desired surge speed along the path (m/s)", gt=0.0)
-    goal_tolerance_m: float = _f(0.3, "distance to the path's end that counts as reached (m)", gt=0.0)
+    desired_speed_mps: float = _f(0.2, "desired surge speed along the path (m/s)", gt=0.0, le=2.0)
+    goal_tolerance_m: float = _f(
+        0.3, "distance to the path's end that counts as reached (m)", gt=0.0, le=10.0
+    )
 
 
 @dataclass(frozen=True)
 class ObstacleConfig:
-    """``[[obstacles]]``: a kinematically moved obstacle (PAPER.md sections 5 and 7).
+    """``[[obstacles]]``: a kinematically moved obstacle (PAPER.md sections 5 and 7); at most
+    10 of them.
 
     Once active, it moves at velocity_mps + w, w ~ N(0, noise_std_mps^2) per axis,
     redrawn every noise_interval_s.
     """
 
-    name: str = _f("", "optional name; default obstacle_N")
+    name: str = _f(
+        "",
+        "optional name (1-64 of A-Z a-z 0-9 . _ -, not starting with . _ -); default obstacle_N",
+        pattern=f"(?:{SAFE_NAME})?",
+    )
     shape: str = _f("sphere", "geometry", choices=("sphere", "cylinder"))
-    position_m: tuple[float, float] = _f((0.0, 0.0), "start position (m, world x and y)")
-    radius_m: float = _f(0.2, "physical radius (m)", gt=0.0)
-    safety_radius_m: float = _f(0.5, "expanded radius for safety checks (m), paper: 0.5", gt=0.0)
-    velocity_mps: tuple[float, float] = _f((0.0, 0.0), "mean velocity once active (m/s)")
-    noise_std_mps: float = _f(0.02, "std of the velocity noise per axis (m/s)", ge=0.0)
-    noise_interval_s: float = _f(1.0, "how often the velocity noise is redrawn (s)", gt=0.0)
+    position_m: tuple[float, float] = _f(
+        (0.0, 0.0), "start position (m, world x and y), inside the pool", ge=-1000.0, le=1000.0
+    )
+    radius_m: float = _f(0.2, "physical radius (m)", gt=0.0, le=2.0)
+    safety_radius_m: float = _f(
+        0.5, "expanded radius for safety checks (m), paper: 0.5; >= radius_m", gt=0.0, le=5.0
+    )
+    velocity_mps: tuple[float, float] = _f((0.0, 0.0), "mean velocity once active (m/s)", ge=-2.0, le=2.0)
+    noise_std_mps: float = _f(0.02, "std of the velocity noise per axis (m/s)", ge=0.0, le=1.0)
+    noise_interval_s: float = _f(
+        1.0, "how often the velocity noise is redrawn (s)", ge=0.01, le=MAX_DURATION_S
+    )
     activation_distance_m: float = _f(
         3.0,
         "starts moving when the vehicle centre comes this close (m); inf = from t = 0",
         gt=0.0,
+        le=100.0,
         allow_inf=True,
     )
 
@@ -210,20 +287,24 @@ class ControllerConfig:
     )
     use_prior: bool = _f(True, "predict obstacles over the horizon with the KF velocity (off: hold them)")
     solver: str = _f("ipopt", "NLP solver: the paper's IPOPT", choices=("ipopt",))
-    ts_s: float = _f(0.2, "control period Ts (s)", gt=0.0)
-    np: int = _f(25, "prediction horizon Np (stages)", ge=1)
-    nc: int = _f(1, "free input moves Nc (1 = the paper's move blocking)", ge=1)
+    ts_s: float = _f(0.2, "control period Ts (s)", ge=0.01, le=2.0)
+    np: int = _f(25, "prediction horizon Np (stages)", ge=1, le=200)
+    nc: int = _f(1, "free input moves Nc (1 = the paper's move blocking)", ge=1, le=200)
     qx: tuple[float, float, float, float, float, float] = _f(
-        (55.0, 55.0, 5.0, 1.0, 800.0, 5.0), "state error weights [x, y, psi, u, v, r]", ge=0.0
+        (55.0, 55.0, 5.0, 1.0, 800.0, 5.0), "state error weights [x, y, psi, u, v, r]", ge=0.0, le=1e6
     )
-    qu: tuple[float, float] = _f((10.0, 25.0), "input increment weights [f_u, f_r]", ge=0.0)
-    q_c: float = _f(300.0, "collision weight at the obstacle's current estimate, per stage", ge=0.0)
-    q_cp: float = _f(300.0, "collision weight at its predicted position, per stage", ge=0.0)
-    k: float = _f(10.0, "logistic sharpness of the collision cost (1/m)", gt=0.0)
-    r_th_m: float = _f(1.0, "base safety radius r_th (m)", gt=0.0)
-    r_th_growth: float = _f(10.0, "r_th,i = r_th + growth * delta_i (paper: 10)", ge=0.0)
+    qu: tuple[float, float] = _f((10.0, 25.0), "input increment weights [f_u, f_r]", ge=0.0, le=1e6)
+    q_c: float = _f(300.0, "collision weight at the obstacle's current estimate, per stage", ge=0.0, le=1e6)
+    q_cp: float = _f(300.0, "collision weight at its predicted position, per stage", ge=0.0, le=1e6)
+    k: float = _f(10.0, "logistic sharpness of the collision cost (1/m)", gt=0.0, le=1000.0)
+    r_th_m: float = _f(1.0, "base safety radius r_th (m)", gt=0.0, le=10.0)
+    r_th_growth: float = _f(10.0, "r_th,i = r_th + growth * delta_i (paper: 10)", ge=0.0, le=1000.0)
     r_th_max_m: float = _f(
-        math.inf, "upper bound of r_th,i (m); inf = the paper's unbounded growth", gt=0.0, allow_inf=True
+        math.inf,
+        "upper bound of r_th,i (m); inf = the paper's unbounded growth",
+        allow_inf=True,
+        gt=0.0,
+        le=100.0,
     )
     reference_lead_m: float = _f(
         0.0,
@@ -231,30 +312,39 @@ class ControllerConfig:
         "closest-point target, which never passes a static obstacle on the path (set e.g. 2.0 then; "
         "it makes the vehicle cut corners)",
         ge=0.0,
+        le=20.0,
     )
     eso_gains: str = _f(
         "bandwidth", "ESO gains: printed (the paper's l1..l9) or bandwidth", choices=("printed", "bandwidth")
     )
     eso_bandwidth_rad_s: tuple[float, float, float] = _f(
-        (1.2, 0.8, 0.8), "ESO bandwidths [yaw, surge, sway] (rad/s) for eso_gains = bandwidth", gt=0.0
+        (1.2, 0.8, 0.8),
+        "ESO bandwidths [yaw, surge, sway] (rad/s) for eso_gains = bandwidth",
+        gt=0.0,
+        le=20.0,
     )
-    eso_lambda: float = _f(1.0, "tanh slope lambda of the ESOs", gt=0.0)
-    kf_accel_std: float = _f(0.04, "KF white-acceleration process noise (m/s^2)", gt=0.0)
-    kf_meas_std_m: float = _f(0.05, "KF position measurement noise (m)", gt=0.0)
+    eso_lambda: float = _f(1.0, "tanh slope lambda of the ESOs", gt=0.0, le=100.0)
+    kf_accel_std: float = _f(0.04, "KF white-acceleration process noise (m/s^2)", gt=0.0, le=10.0)
+    kf_meas_std_m: float = _f(0.05, "KF position measurement noise (m)", gt=0.0, le=10.0)
     kf_maneuver_nis: float | None = _f(
         None,
         "restart a track from its last two measurements when a measurement's normalised innovation "
         "squared exceeds this (13.8 = chi-square 99.9 %, 2 dof); unset = off",
         gt=0.0,
+        le=1e6,
     )
-    m11: float | None = _f(None, "model surge inertia (kg); unset = the plant's", gt=0.0)
-    m22: float | None = _f(None, "model sway inertia (kg); unset = the plant's", gt=0.0)
-    m33: float | None = _f(None, "model yaw inertia (kg m^2); unset = the plant's", gt=0.0)
-    d11: float | None = _f(None, "model surge damping (N s/m); unset = the plant's", ge=0.0)
-    d22: float | None = _f(None, "model sway damping (N s/m); unset = the plant's", ge=0.0)
-    d33: float | None = _f(None, "model yaw damping (N m s/rad); unset = the plant's", ge=0.0)
-    fin_gain_n_per_hz: float | None = _f(None, "believed fin gain (N/Hz); unset = the plant's", gt=0.0)
-    fin_lever_arm_m: float | None = _f(None, "believed fin lever arm (m); unset = the plant's", gt=0.0)
+    m11: float | None = _f(None, "model surge inertia (kg); unset = the plant's", gt=0.0, le=1000.0)
+    m22: float | None = _f(None, "model sway inertia (kg); unset = the plant's", gt=0.0, le=1000.0)
+    m33: float | None = _f(None, "model yaw inertia (kg m^2); unset = the plant's", gt=0.0, le=100.0)
+    d11: float | None = _f(None, "model surge damping (N s/m); unset = the plant's", ge=0.0, le=1000.0)
+    d22: float | None = _f(None, "model sway damping (N s/m); unset = the plant's", ge=0.0, le=1000.0)
+    d33: float | None = _f(None, "model yaw damping (N m s/rad); unset = the plant's", ge=0.0, le=100.0)
+    fin_gain_n_per_hz: float | None = _f(
+        None, "believed fin gain (N/Hz); unset = the plant's", gt=0.0, le=100.0
+    )
+    fin_lever_arm_m: float | None = _f(
+        None, "believed fin lever arm (m); unset = the plant's", gt=0.0, le=2.0
+    )
 
 
 @dataclass(frozen=True)
@@ -268,12 +358,12 @@ class CameraConfig:
         "ideal: truth + Gaussian noise; rendered: MuJoCo frames + ArUco",
         choices=("ideal", "rendered"),
     )
-    rate_hz: float | None = _f(None, "frame rate (Hz); unset: 50 ideal, 10 rendered", gt=0.0, le=500.0)
+    rate_hz: float | None = _f(None, "frame rate (Hz); unset: 50 ideal, 10 rendered", ge=1.0, le=500.0)
     latency_s: float | None = _f(
         None, "capture to delivery (s); unset: 0 ideal, 0.05 rendered", ge=0.0, le=1.0
     )
     noise_std: tuple[float, float, float] = _f(
-        (0.002, 0.002, 0.0035), "ideal: pose noise std [x m, y m, psi rad]", ge=0.0
+        (0.002, 0.002, 0.0035), "ideal: pose noise std [x m, y m, psi rad]", ge=0.0, le=1.0
     )
     width: int = _f(
         1280, "rendered: image width (px), 4:3 with height, 640 to the offscreen 1280", ge=640, le=1280
@@ -281,7 +371,9 @@ class CameraConfig:
     height: int = _f(960, "rendered: image height (px), 480 to the offscreen 960", ge=480, le=960)
     image_noise_std: float = _f(2.0, "rendered: Gaussian pixel noise (8-bit grey levels)", ge=0.0, le=60.0)
     blur_sigma_px: float = _f(0.0, "rendered: Gaussian optical blur sigma (px); 0 = sharp", ge=0.0, le=10.0)
-    roi_px: int = _f(128, "rendered: least side of the tracking window (px); 0 = always the full frame", ge=0)
+    roi_px: int = _f(
+        128, "rendered: least side of the tracking window (px); 0 = always the full frame", ge=0, le=1280
+    )
 
     @property
     def frame_rate_hz(self) -> float:
@@ -305,10 +397,13 @@ class SonarConfig:
         "ideal", "ideal: truth + noise per scan; scanning: ray-cast pings", choices=("ideal", "scanning")
     )
     scan_period_s: float | None = _f(
-        None, "time per scan (s); unset: 2 ideal, derived from the step when scanning", gt=0.0
+        None,
+        "time per scan (s); unset: 2 ideal, derived from the step when scanning",
+        ge=0.05,
+        le=600.0,
     )
-    range_m: float | None = _f(None, "maximum range (m); unset: 8 ideal, 4 scanning", gt=0.0, le=50.0)
-    noise_std_m: float = _f(0.05, "ideal: position noise std per axis (m)", ge=0.0)
+    range_m: float | None = _f(None, "maximum range (m); unset: 8 ideal, 4 scanning", ge=0.5, le=50.0)
+    noise_std_m: float = _f(0.05, "ideal: position noise std per axis (m)", ge=0.0, le=5.0)
     step_deg: float | None = _f(
         None, "scanning: head step per ping (deg); unset: 3.6 (4 grad)", ge=0.1, le=10.0
     )
@@ -319,21 +414,23 @@ class SonarConfig:
     beam_v_deg: float = _f(25.0, "scanning: vertical beam width (deg)", gt=0.0, le=90.0)
     rays_h: int = _f(3, "scanning: rays across the beam horizontally", ge=1, le=50)
     rays_v: int = _f(7, "scanning: rays across the beam vertically", ge=1, le=50)
-    sound_speed_mps: float = _f(1500.0, "scanning: speed of sound (m/s)", gt=0.0)
+    sound_speed_mps: float = _f(1500.0, "scanning: speed of sound (m/s)", ge=1300.0, le=1700.0)
     ping_overhead_s: float = _f(
-        0.0223, "scanning: per-ping overhead (s); Ping360: 10 s per turn at 1 grad, 2 m", ge=0.0
+        0.0223, "scanning: per-ping overhead (s); Ping360: 10 s per turn at 1 grad, 2 m", ge=0.0, le=1.0
     )
     bin_m: float = _f(0.025, "scanning: range bin (m)", ge=0.001, le=1.0)
-    range_noise_std_m: float = _f(0.01, "scanning: additive range noise std (m)", ge=0.0)
-    range_noise_frac: float = _f(0.005, "scanning: multiplicative range noise std (fraction)", ge=0.0)
-    wall_margin_m: float = _f(0.35, "scanning: echoes this close to the pool's walls are walls (m)", ge=0.0)
-    cluster_eps_m: float = _f(0.3, "scanning: echoes closer than this form one object (m)", gt=0.0)
-    min_returns: int = _f(2, "scanning: echoes an object needs to be reported", ge=1)
+    range_noise_std_m: float = _f(0.01, "scanning: additive range noise std (m)", ge=0.0, le=1.0)
+    range_noise_frac: float = _f(0.005, "scanning: multiplicative range noise std (fraction)", ge=0.0, le=0.5)
+    wall_margin_m: float = _f(
+        0.35, "scanning: echoes this close to the pool's walls are walls (m)", ge=0.0, le=5.0
+    )
+    cluster_eps_m: float = _f(0.3, "scanning: echoes closer than this form one object (m)", gt=0.0, le=5.0)
+    min_returns: int = _f(2, "scanning: echoes an object needs to be reported", ge=1, le=1000)
     gate_m: float = _f(
-        1.0, "scanning: a detection farther than this from every track starts a new one (m)", gt=0.0
+        1.0, "scanning: a detection farther than this from every track starts a new one (m)", gt=0.0, le=20.0
     )
     track_timeout_scans: float = _f(
-        3.0, "scanning: a track not seen for this many scan periods is dropped", gt=0.0
+        3.0, "scanning: a track not seen for this many scan periods is dropped", gt=0.0, le=1000.0
     )
 
     @property
@@ -408,7 +505,12 @@ class ArmTarget:
     """One ``[manipulator] schedule`` entry: at ``t_s`` the arm's servos get these position
     targets; a joint left out keeps its target. Zero is the stowed pose."""
 
-    t_s: float = _f(0.0, "simulated time the targets are applied at (s); entries in increasing order", ge=0.0)
+    t_s: float = _f(
+        0.0,
+        "simulated time the targets are applied at (s); entries in increasing order",
+        ge=0.0,
+        le=MAX_DURATION_S,
+    )
     shoulder_yaw: float | None = _f(
         None, "shoulder yaw target (rad, [-1.57, 1.57], about the vertical); unset = unchanged"
     )
@@ -435,6 +537,7 @@ class ManipulatorConfig:
         (),
         "entries {t_s = ..., <joint> = ...}, t_s strictly increasing; each names at least one of "
         "shoulder_yaw, shoulder_pitch, elbow, wrist_roll, gripper; empty = stowed all run",
+        max_len=1000,
     )
 
 
@@ -476,9 +579,34 @@ _SECTION_TYPES: dict[str, type] = {
 }
 
 
+_CONTROL = {c: f"\\x{c:02x}" for c in (*range(0x20), 0x7F)} | {
+    0x09: "\\t",
+    0x0A: "\\n",
+    0x0D: "\\r",
+    0x85: "\\x85",
+    0x2028: "\\u2028",
+    0x2029: "\\u2029",
+}
+MAX_SHOWN = 200  # characters of a value echoed in a message
+
+
+def one_line(text: str) -> str:
+    """``text`` with every control character (and Unicode line separator) escaped, so that a
+    message always prints as one line whatever a user put in a key, a value or a path."""
+    return text.translate(_CONTROL)
+
+
+def shown(value: Any) -> str:
+    """A value as a message echoes it: strings quoted, control characters escaped, at most
+    MAX_SHOWN characters."""
+    text = repr(value) if isinstance(value, str) else str(value)
+    if len(text) > MAX_SHOWN:
+        text = text[: MAX_SHOWN - 3] + "..."
+    return one_line(text)
+
+
 def _fail(src: str, key: str, value: Any, allowed: str) -> ScenarioError:
-    shown = value if not isinstance(value, str) else repr(value)
-    return ScenarioError(f"{src}: {key} = {shown}: {allowed}")
+    return ScenarioError(one_line(f"{src}: {key} = {shown(value)}: {allowed}"))
 
 
 def _coerce(value: Any, tp: Any, src: str, key: str) -> Any:
@@ -544,6 +672,11 @@ def _scalars(value: Any) -> list[float]:
     return [value] if isinstance(value, (int, float)) and not isinstance(value, bool) else []
 
 
+def _bound(bound: Any, i: int) -> float | None:
+    """The bound of element i: one bound for all, or one per element."""
+    return bound[i] if isinstance(bound, tuple) else bound
+
+
 def _check_range(value: Any, meta: dict, src: str, key: str) -> None:
     if value is None:
         return
@@ -551,15 +684,53 @@ def _check_range(value: Any, meta: dict, src: str, key: str) -> None:
         raise _fail(src, key, value, "must be one of " + ", ".join(repr(c) for c in meta["choices"]))
     if meta["min_len"] is not None and len(value) < meta["min_len"]:
         raise _fail(src, key, _show(value), f"needs at least {meta['min_len']} entries")
-    for x in _scalars(value):
-        if math.isinf(x) and not (x > 0 and meta["allow_inf"]):
+    if meta["max_len"] is not None and len(value) > meta["max_len"]:
+        what = "characters" if isinstance(value, str) else "entries"
+        raise _fail(src, key, _show(value), f"has {len(value)} {what}; at most {meta['max_len']}")
+    if meta["pattern"] is not None and not re.fullmatch(meta["pattern"], value):
+        raise _fail(
+            src,
+            key,
+            value,
+            "must be 1-64 of A-Z a-z 0-9 . _ - starting with a letter or digit (it becomes a path)",
+        )
+    flat = isinstance(value, tuple) and not any(isinstance(v, tuple) for v in value)
+    for i, x in enumerate(_scalars(value)):
+        j = i if flat else 0  # per-element bounds apply to flat fixed-length arrays
+        name = f"{key}[{i}]" if flat else key
+        if isinstance(x, float) and math.isinf(x):  # (an int of any size is finite)
+            if x > 0 and meta["allow_inf"]:
+                continue
             raise _fail(src, key, _show(value), "must be finite")
-        if meta["gt"] is not None and not x > meta["gt"]:
-            raise _fail(src, key, _show(value), f"must be > {meta['gt']:g}")
-        if meta["ge"] is not None and not x >= meta["ge"]:
-            raise _fail(src, key, _show(value), f"must be >= {meta['ge']:g}")
-        if meta["le"] is not None and not x <= meta["le"]:
-            raise _fail(src, key, _show(value), f"must be <= {meta['le']:g}")
+        gt, ge, le = (_bound(meta[b], j) for b in ("gt", "ge", "le"))
+        if gt is not None and not x > gt:
+            raise _fail(src, name, x, f"must be > {_num(gt)}{_range_hint(meta, j)}")
+        if ge is not None and not x >= ge:
+            raise _fail(src, name, x, f"must be >= {_num(ge)}{_range_hint(meta, j)}")
+        if le is not None and not x <= le:
+            raise _fail(src, name, x, f"must be <= {_num(le)}{_range_hint(meta, j)}")
+
+
+def _num(bound: float) -> str:
+    return str(bound) if isinstance(bound, int) else f"{bound:g}"
+
+
+def _range_hint(meta: dict, i: int = 0) -> str:
+    text = range_text(meta, i)
+    return f" (allowed: {text})" if text else ""
+
+
+def range_text(meta: dict, i: int = 0) -> str:
+    """The allowed interval of a field (element i of a per-element bound), e.g. ``(0, 3600]``;
+    empty for a field without numeric bounds."""
+    gt, ge, le = (_bound(meta.get(b), i) for b in ("gt", "ge", "le"))
+    if gt is None and ge is None and le is None:
+        return ""
+    lo = f"({_num(gt)}" if gt is not None else (f"[{_num(ge)}" if ge is not None else "(-inf")
+    hi = f"{_num(le)}]" if le is not None else "inf)"
+    if meta.get("allow_inf"):
+        hi = hi + " or inf"
+    return f"{lo}, {hi}"
 
 
 def _show(value: Any) -> Any:
@@ -591,8 +762,8 @@ def _parse_override_value(value: Any) -> Any:
     if not isinstance(value, str):
         return value
     try:
-        return tomllib.loads(f"v = {value}")["v"]
-    except tomllib.TOMLDecodeError:
+        return toml_loads(f"v = {value}", "")["v"]
+    except ScenarioError:
         return value
 
 
@@ -639,8 +810,7 @@ def scenario_from_dict(raw: dict, src: str = "<memory>") -> Scenario:
             raise _fail(
                 src, k, raw[k], "unknown section; allowed: " + ", ".join([*_SECTION_TYPES, "obstacles"])
             )
-    if "scenario" not in raw:
-        raise _fail(src, "scenario", None, "a [scenario] table with at least name is required")
+    _require_name(raw, src)
     parts = {name: _build(cls, raw.get(name, {}), src, name) for name, cls in _SECTION_TYPES.items()}
     obstacles_raw = raw.get("obstacles", [])
     if not isinstance(obstacles_raw, list):
@@ -656,19 +826,24 @@ def _inside_pool(pool: PoolConfig, xy: tuple[float, float], margin: float) -> bo
 
 
 def _check_clocks(sc: Scenario) -> None:
-    """Every clock ticks on physics steps: its period must be a whole number of them."""
+    """Every clock ticks on physics steps: its period must be a whole number of them, whether
+    the rate is set or a default (a default that does not fit is refused like a set one)."""
     dt = sc.physics.timestep_s
     cam, son = sc.sensors.camera, sc.sensors.sonar
     periods = [("controller.ts_s", sc.controller.ts_s, sc.controller.ts_s)]
-    if cam.rate_hz is not None:
-        periods.append(("sensors.camera.rate_hz", cam.rate_hz, 1.0 / cam.rate_hz))
-    if son.mode == "ideal" and son.scan_period_s is not None:
-        periods.append(("sensors.sonar.scan_period_s", son.scan_period_s, son.scan_period_s))
+    cam_value = cam.rate_hz if cam.rate_hz is not None else f"unset ({cam.frame_rate_hz:g} Hz for {cam.mode})"
+    periods.append(("sensors.camera.rate_hz", cam_value, 1.0 / cam.frame_rate_hz))
+    if son.mode == "ideal":
+        son_value = son.scan_period_s if son.scan_period_s is not None else "unset (2 s for ideal)"
+        periods.append(("sensors.sonar.scan_period_s", son_value, son.ideal_period_s))
     for key, value, period in periods:
         n = period / dt
         if round(n) < 1 or abs(n - round(n)) > 1e-6 * max(1.0, n):
-            raise _fail(
-                sc.source, key, value, f"its period must be a whole number of physics.timestep_s ({dt:g} s)"
+            raise ScenarioError(
+                one_line(
+                    f"{sc.source}: {key} = {value if isinstance(value, str) else shown(value)}: its "
+                    f"period must be a whole number of physics.timestep_s ({dt:g} s)"
+                )
             )
 
 
@@ -697,6 +872,15 @@ def _check_sensors(sc: Scenario) -> None:
         key = "scan_period_s" if son.scan_period_s is not None else "step_deg"
         value = son.scan_period_s if son.scan_period_s is not None else son.step_deg or 3.6
         raise _fail(sc.source, f"sensors.sonar.{key}", value, str(exc).split(": ", 1)[-1]) from None
+    ping = son.device().ping_time_s
+    if ping < MIN_PING_S:
+        raise _fail(
+            sc.source,
+            "sensors.sonar.ping_overhead_s",
+            son.ping_overhead_s,
+            f"a ping takes {ping * 1e3:.3g} ms (2 range_m / sound_speed_mps + ping_overhead_s); "
+            f"at least {MIN_PING_S * 1e3:g} ms, so at most {1 / MIN_PING_S:g} pings a second",
+        )
 
 
 def _check_manipulator(sc: Scenario) -> None:
@@ -731,12 +915,101 @@ def _check_manipulator(sc: Scenario) -> None:
                 )
 
 
+def _check_controller(sc: Scenario) -> None:
+    c, src = sc.controller, sc.source
+    if c.nc > c.np:
+        raise _fail(
+            src, "controller.nc", c.nc, f"must be <= controller.np ({c.np}): free moves within the horizon"
+        )
+    if c.r_th_max_m < c.r_th_m:
+        raise _fail(
+            src, "controller.r_th_max_m", c.r_th_max_m, f"must be >= controller.r_th_m ({c.r_th_m:g})"
+        )
+
+
+def _check_vehicle(sc: Scenario) -> None:
+    """Inertias include the added mass, so they cannot be below the model's rigid body's; m11 and
+    m22 may differ by at most MAX_INERTIA_RATIO (their difference is applied explicitly)."""
+    from twin.world import vehicle_rigid_inertia  # compiles the model once per process
+
+    mass, izz = vehicle_rigid_inertia()
+    v = sc.vehicle
+    for key, value, rigid, unit in (
+        ("m11", v.m11, mass, "kg"),
+        ("m22", v.m22, mass, "kg"),
+        ("m33", v.m33, izz, "kg m^2"),
+    ):
+        if value < rigid - 1e-9:
+            raise _fail(
+                sc.source,
+                f"vehicle.{key}",
+                value,
+                f"must be >= the model's rigid-body value {rigid:.6g} {unit} (added mass cannot be negative)",
+            )
+
+    hi, lo = max(v.m11, v.m22), min(v.m11, v.m22)
+    if hi > MAX_INERTIA_RATIO * lo:
+        key = "m22" if v.m22 >= v.m11 else "m11"
+        raise _fail(
+            sc.source,
+            f"vehicle.{key}",
+            hi,
+            f"must be <= {MAX_INERTIA_RATIO:g} x the other of m11, m22 ({lo:g} kg): the twin applies their "
+            "difference explicitly, which diverges beyond 2x",
+        )
+
+
+def _check_path(sc: Scenario) -> None:
+    wps = sc.path.waypoints
+    for i in range(1, len(wps)):
+        if math.hypot(wps[i][0] - wps[i - 1][0], wps[i][1] - wps[i - 1][1]) < MIN_SEGMENT_M:
+            raise _fail(
+                sc.source,
+                f"path.waypoints[{i}]",
+                list(wps[i]),
+                f"is within {MIN_SEGMENT_M:g} m of the previous waypoint {list(wps[i - 1])}: consecutive "
+                "waypoints must differ",
+            )
+
+
+def work_estimate(sc: Scenario) -> dict[str, int]:
+    """What a run of ``sc`` costs at most, known before it starts: physics steps, control cycles
+    (NMPC solves), NMPC decision variables per solve, camera frames, sonar pings, sonar rays
+    (ray casts), time-series values (rows x columns, 8 bytes each in memory) and recorded frames."""
+    dur, dt = sc.scenario.duration_s, sc.physics.timestep_s
+    c, son = sc.controller, sc.sensors.sonar
+    if son.mode == "scanning":
+        dev = son.device()
+        pings = math.ceil(dur / dev.ping_time_s)
+        rays = pings * son.rays_h * son.rays_v
+    else:
+        pings = math.ceil(dur / son.ideal_period_s)
+        rays = 0
+    cycles = math.floor(dur / c.ts_s) + 1
+    columns = _TIMESERIES_BASE_COLUMNS + _TIMESERIES_OBSTACLE_COLUMNS * len(sc.obstacles)
+    return {
+        "physics_steps": round(dur / dt),
+        "control_cycles": cycles,
+        "nmpc_variables": c.np * 6 + c.nc * 2,
+        "camera_frames": math.floor(dur * sc.sensors.camera.frame_rate_hz) + 1,
+        "sonar_pings": pings,
+        "sonar_rays": rays,
+        "timeseries_values": cycles * columns,
+        "recorded_frames": math.floor(dur * sc.recording.camera_rate_hz) + 1,
+    }
+
+
 def _check_consistency(sc: Scenario) -> None:
     """Checks that involve more than one key."""
+    src, pool = sc.source, sc.pool
+    if len(sc.obstacles) > MAX_OBSTACLES:
+        raise _fail(src, "obstacles", f"[{len(sc.obstacles)} tables]", f"at most {MAX_OBSTACLES} obstacles")
     _check_clocks(sc)
     _check_sensors(sc)
     _check_manipulator(sc)
-    src, pool = sc.source, sc.pool
+    _check_controller(sc)
+    _check_path(sc)
+    _check_vehicle(sc)
     start = sc.vehicle.initial_state[:2]
     if not _inside_pool(pool, start, sc.vehicle.radius_m):
         raise _fail(
@@ -777,38 +1050,169 @@ def _check_consistency(sc: Scenario) -> None:
         names.add(name)
 
 
+MAX_FILE_BYTES = 1 << 20  # scenario and study files: 1 MiB, far above any real one
+
+
+def read_input_file(path: str | Path, what: str = "scenario") -> str:
+    """The text of a scenario or study file: a regular file of at most MAX_FILE_BYTES, UTF-8
+    with or without a byte-order mark. Checked before reading, so ``/dev/zero``, a FIFO or a
+    directory is refused at once.
+
+    Raises:
+        ScenarioError: one line naming the file and what is wrong.
+    """
+    src = one_line(str(path))
+    if str(path) == "":
+        raise ScenarioError(f"'': no {what} file named (an empty path)")
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        if os.path.islink(path):
+            raise ScenarioError(f"{src}: is a link to nowhere (a dangling symlink)") from None
+        raise ScenarioError(f"{src}: no such {what} file") from None
+    except OSError as exc:
+        raise ScenarioError(f"{src}: cannot read: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise ScenarioError(f"{src}: is a directory, not a {what} file")
+    if not stat.S_ISREG(st.st_mode):
+        raise ScenarioError(f"{src}: is not a regular file (a device, FIFO or socket); give a {what} file")
+    if st.st_size > MAX_FILE_BYTES:
+        raise ScenarioError(
+            f"{src}: is {st.st_size} bytes; a {what} file may have at most {MAX_FILE_BYTES} bytes"
+        )
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
+    except OSError as exc:
+        raise ScenarioError(f"{src}: cannot read: {exc.strerror or exc}") from None
+    if len(data) > MAX_FILE_BYTES:  # grew since the stat
+        raise ScenarioError(f"{src}: a {what} file may have at most {MAX_FILE_BYTES} bytes")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{src}: is not UTF-8 text (byte {exc.start}: {data[exc.start]:#04x})") from None
+
+
+def toml_loads(text: str, src: str) -> dict:
+    """Parse TOML text (a leading byte-order mark is dropped).
+
+    Raises:
+        ScenarioError: not valid TOML, or nested too deeply for the parser, in one line.
+    """
+    try:
+        return tomllib.loads(text.removeprefix("\ufeff"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(one_line(f"{src}: not valid TOML: {exc}")) from None
+    except RecursionError:  # tomllib recurses per level of nested arrays or tables
+        raise ScenarioError(f"{src}: not valid TOML here: arrays or tables nested too deeply") from None
+
+
 def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
     """Load and validate a scenario TOML file.
 
     Args:
-        path: the TOML file.
+        path: the TOML file (at most MAX_FILE_BYTES, UTF-8 with or without a BOM).
         overrides: ``{"section.key": value}``; string values are parsed as TOML values.
 
     Raises:
         ScenarioError: a missing or unreadable file, bad TOML, or an invalid key or value.
     """
-    src = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ScenarioError(f"{src}: no such scenario file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"{src}: cannot read: {exc}") from None
-    return scenario_from_text(text, src, overrides)
+    text = read_input_file(path, "scenario")
+    return scenario_from_text(text, one_line(str(path)), overrides)
 
 
 def scenario_from_text(text: str, src: str = "<memory>", overrides: dict[str, Any] | None = None) -> Scenario:
     """Validate a scenario given as TOML text (``src`` names it in messages), with overrides as
     :func:`load_scenario` takes them. A study ships the text to its workers, so a Ray node needs
-    no copy of the scenario files.
+    no copy of the scenario files. The text itself must name the scenario (``[scenario] name``):
+    overrides change a scenario, they do not make one.
 
     Raises:
         ScenarioError: bad TOML, or an invalid key or value.
     """
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{src}: not valid TOML: {exc}") from None
+    src = one_line(src)
+    raw = toml_loads(text, src)
+    _require_name(raw, src)
     for key, value in (overrides or {}).items():
         _apply_override(raw, key, value, f"{src} (override)")
     return scenario_from_dict(raw, src)
+
+
+def _require_name(raw: dict, src: str) -> None:
+    meta = raw.get("scenario")
+    if not isinstance(meta, dict) or "name" not in meta:
+        raise _fail(
+            src,
+            "scenario.name",
+            None,
+            'a scenario needs a [scenario] table with its name, e.g. name = "run1"',
+        )
+
+
+def _default_text(f: dataclasses.Field) -> str:
+    if f.default is not dataclasses.MISSING:
+        v = f.default
+    else:
+        return ""
+    if v is None:
+        return "unset"
+    if isinstance(v, str):
+        return f'"{v}"' if v else '""'
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, tuple):
+        return json_text(v) if len(str(v)) <= 40 else "(see file)"
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def json_text(v: Any) -> str:
+    """A default as TOML would spell it (arrays in brackets)."""
+    if isinstance(v, tuple):
+        return "[" + ", ".join(json_text(x) for x in v) + "]"
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _allowed_text(meta: dict, tp: Any) -> str:
+    if meta.get("choices"):
+        return ", ".join(f"`{c}`" for c in meta["choices"])
+    if meta.get("pattern"):
+        empty = " (or empty)" if meta["pattern"].endswith("?") else ""
+        return "1-64 of `A-Z a-z 0-9 . _ -`, first a letter or digit" + empty
+    if tp is str and meta.get("max_len") is not None:
+        return f"at most {meta['max_len']} characters"
+    if tp is bool:
+        return "`true`, `false`"
+    parts = []
+    per_element = [b for b in (meta.get("gt"), meta.get("ge"), meta.get("le")) if isinstance(b, tuple)]
+    if per_element:
+        parts.append(" ".join(range_text(meta, i) for i in range(len(per_element[0]))))
+    elif range_text(meta):
+        parts.append(range_text(meta))
+    if meta.get("min_len") is not None or meta.get("max_len") is not None:
+        parts.append(f"{meta.get('min_len') or 0}-{meta.get('max_len') or 'any'} entries")
+    return "; ".join(parts) or "any"
+
+
+def settings_table() -> str:
+    """Every scenario key with its default, its allowed values and its meaning, as the README's
+    markdown table (tests/test_hostile.py checks that the README holds exactly this)."""
+    rows = ["| key | default | allowed | meaning |", "|---|---|---|---|"]
+
+    def add(prefix: str, cls: type) -> None:
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if dataclasses.is_dataclass(hints[f.name]):
+                add(f"{prefix}.{f.name}", hints[f.name])
+                continue
+            meta = f.metadata
+            allowed = _allowed_text(meta, hints[f.name])
+            if cls is ArmTarget and f.name in ARM_RANGES:
+                allowed = "[{:g}, {:g}]".format(*ARM_RANGES[f.name])
+            doc = meta["doc"].replace("|", "/")
+            rows.append(f"| `{prefix}.{f.name}` | `{_default_text(f)}` | {allowed} | {doc} |")
+
+    for name, cls in _SECTION_TYPES.items():
+        add(name, cls)
+    add("manipulator.schedule[i]", ArmTarget)
+    add("obstacles.N", ObstacleConfig)
+    return "\n".join(rows) + "\n"

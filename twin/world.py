@@ -8,6 +8,7 @@ added-mass armatures are set from ``[vehicle]``. Everything happens in memory.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -196,6 +197,18 @@ def rigid_body_inertia(model: mujoco.MjModel) -> tuple[float, float, np.ndarray]
     mujoco.mj_fullM(model, data, full)
     izz = full[yaw, yaw] - model.dof_armature[yaw]
     return float(model.body_subtreemass[hull]), float(izz), data.subtree_com[hull].copy()
+
+
+@functools.lru_cache(maxsize=1)
+def vehicle_rigid_inertia() -> tuple[float, float]:
+    """The vehicle model's rigid mass (kg) and yaw inertia (kg m^2), stowed: the least
+    ``vehicle.m11``/``m22`` and ``m33`` a scenario may give (the loader checks them)."""
+    spec = mujoco.MjSpec()
+    spec.attach(
+        mujoco.MjSpec.from_file(str(VEHICLE_XML)), frame=spec.worldbody.add_frame(), prefix=VEHICLE_PREFIX
+    )
+    mass, izz, _ = rigid_body_inertia(spec.compile())
+    return mass, izz
 
 
 def _added_mass(model: mujoco.MjModel, sc: Scenario) -> AddedMassSplit:
