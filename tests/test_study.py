@@ -20,7 +20,7 @@ from conftest import ROOT, run_twin
 from scipy.stats import binomtest
 
 from twin.scenario import ScenarioError
-from twin.study import TIMING_COLUMNS, load_study, read_results, run_study
+from twin.study import TIMING_COLUMNS, check_ray_address, load_study, read_results, run_study
 
 STUDIES = sorted((ROOT / "scenarios" / "studies").glob("*.toml"))
 SCENARIO = (ROOT / "scenarios" / "paper_curve_1obs.toml").as_posix()
@@ -150,8 +150,10 @@ def test_ray_in_process_with_an_existing_local_instance(
     """ray.init(num_cpus=2) first, then the study joins that instance (the test's own Ray)."""
     ray = pytest.importorskip("ray")
     monkeypatch.setenv("RAY_worker_niceness", "0")  # as a study's own local Ray (twin/study.py)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ctx = ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
+        # --ray HOST:PORT is checked with a real GCS call first: the real GCS passes it.
+        check_ray_address(ctx.address_info["gcs_address"])
         study = load_study(_write(tmp_path / "tiny.toml", TINY), seeds=1)
         outcome = run_study(study, tmp_path / "out", ray_address=None)
     finally:
@@ -311,9 +313,9 @@ def test_bad_study_files_exit_2_with_one_line_and_write_nothing(
 def test_bad_arguments_and_a_foreign_directory(tmp_path: Path, tiny_local: Path) -> None:
     study = _write(tmp_path / "tiny.toml", TINY)
     for args, needle in (
-        (("--workers", "0"), "--workers 0"),
-        (("--seeds", "0"), "--seeds 0"),
-        (("--seeds", "x"), "invalid int"),
+        (("--workers", "0"), "--workers: '0': must be an integer in [1, 256]"),
+        (("--seeds", "0"), "--seeds: '0': must be an integer in [1, 100000]"),
+        (("--seeds", "x"), "--seeds: 'x': must be an integer"),
     ):
         res = run_twin("study", str(study), "--out", str(tmp_path / "o"), *args)
         assert res.returncode == 2 and needle in res.stderr and len(res.stderr.strip().splitlines()) == 1
@@ -394,7 +396,7 @@ def test_wilson_interval_edges() -> None:
 
 
 def test_study_errors_name_the_study_file(tmp_path: Path) -> None:
-    with pytest.raises(ScenarioError, match=r"s\.toml: study\.seeds = -2: must be >= 1"):
+    with pytest.raises(ScenarioError, match=r"s\.toml: study\.seeds = -2: must be a seed count in \[1, "):
         load_study(
             _write(tmp_path / "s.toml", f'[study]\nname = "x"\nscenarios = ["{SCENARIO}"]\nseeds = -2\n')
         )

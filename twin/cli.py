@@ -17,37 +17,112 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import signal
 import sys
-import tempfile
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from twin.outputs import summary_text, terminal_bar, timeseries_text, write_atomic
-from twin.scenario import ScenarioError, load_scenario
+from twin.outputs import (
+    OutputDir,
+    check_output_path,
+    summary_text,
+    terminal_bar,
+    timeseries_text,
+    write_atomic,
+)
+from twin.scenario import MAX_DURATION_S, SEED_MAX, ScenarioError, load_scenario, one_line, shown
+
+RUN_OUTPUTS = ("summary.json", "timeseries.csv", "recording.rrd")
+MAX_WORKERS = 256
 
 
 def _parse_sets(items: Sequence[str]) -> dict[str, str]:
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ScenarioError(f"--set {item!r}: expected key=value, e.g. --set vehicle.d11=60")
+        if not sep or not key.strip():
+            raise ScenarioError(f"--set {shown(item)}: expected key=value, e.g. --set vehicle.d11=60")
         out[key.strip()] = value.strip()
     return out
 
 
+def _number(text: str, kind: type, lo: float, hi: float, what: str) -> float:
+    """A flag's number, or argparse's one-line error naming the value and the allowed range."""
+    try:
+        value = kind(text)
+    except (ValueError, OverflowError):
+        raise argparse.ArgumentTypeError(f"{shown(text)}: must be {what}") from None
+    if not (lo <= value <= hi):  # also refuses nan
+        raise argparse.ArgumentTypeError(f"{shown(text)}: must be {what}")
+    return value
+
+
+def seed_flag(text: str) -> int:
+    """``--seed``: an integer in [0, 2^32 - 1], as ``scenario.seed``."""
+    return int(_number(text, int, 0, SEED_MAX, f"an integer in [0, {SEED_MAX}]"))
+
+
+def seconds_flag(text: str) -> float:
+    """``twin drive --seconds``: simulated seconds in (0, 3600], as ``scenario.duration_s``."""
+    value = _number(text, float, 0.0, MAX_DURATION_S, f"a number of seconds in (0, {MAX_DURATION_S:g}]")
+    if value <= 0.0:
+        raise argparse.ArgumentTypeError(
+            f"{shown(text)}: must be a number of seconds in (0, {MAX_DURATION_S:g}]"
+        )
+    return value
+
+
+def fin_flag(text: str) -> float:
+    """``twin drive --fins``: a fin frequency (Hz), finite; the model's limit is checked later."""
+    return _number(text, float, -100.0, 100.0, "a fin frequency in [-100, 100] Hz")
+
+
+def workers_flag(text: str) -> int:
+    """``twin study --workers``: parallel runs in [1, 256]."""
+    return int(_number(text, int, 1, MAX_WORKERS, f"an integer in [1, {MAX_WORKERS}]"))
+
+
+def seeds_flag(text: str) -> int:
+    """``twin study --seeds``: the first N seeds, N in [1, 100000]."""
+    from twin.study import MAX_SEEDS
+
+    return int(_number(text, int, 1, MAX_SEEDS, f"an integer in [1, {MAX_SEEDS}]"))
+
+
+def _out_flag(text: str | None, default: Path) -> Path:
+    if text is None:
+        return default
+    if text.strip() == "":
+        raise ScenarioError(f"--out {text!r}: must name a directory (it is empty)")
+    return Path(text)
+
+
 def _cmd_drive(args: argparse.Namespace) -> int:
-    from twin.sim import Twin
+    from twin.sim import PhysicsDiverged, Twin
 
     sc = load_scenario(args.scenario, _parse_sets(args.set))
     tw = Twin(sc)
     tw.reset(seed=args.seed)
     left, right = args.fins
+    lim = tw.world.fins.max_hz
+    for side, hz in (("LEFT", left), ("RIGHT", right)):
+        if abs(hz) > lim:
+            raise ScenarioError(
+                f"--fins {left:g} {right:g}: {side} = {hz:g} Hz is beyond the fins' limit of "
+                f"+-{lim:g} Hz (vehicle.fin_max_hz)"
+            )
     tw.set_fin_frequencies(left, right)
     start = tw.truth()
     wall0 = time.perf_counter()
-    tw.advance(args.seconds)
+    try:
+        tw.advance(args.seconds)
+    except PhysicsDiverged as exc:
+        print(
+            f"twin: the physics diverged at t = {exc.time_s:.3f} s: {one_line(exc.reason)}", file=sys.stderr
+        )
+        return 0
     wall = time.perf_counter() - wall0
     x, y, psi, u, v, r = tw.truth()
     print(f"scenario   {sc.scenario.name} (seed {tw.seed})")
@@ -78,9 +153,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from twin.loop import ClosedLoop
 
     sc = load_scenario(args.scenario, _parse_sets(args.set))
-    out = Path(args.out) if args.out else Path("runs") / sc.scenario.name
-    if out.exists() and not out.is_dir():
-        raise ScenarioError(f"--out {out}: exists and is not a directory")
+    out = _out_flag(args.out, Path("runs") / sc.scenario.name)
+    check_output_path(out, RUN_OUTPUTS)
     record = not args.no_record
     if args.connect is not None:
         from twin.recording import DEFAULT_VIEWER_URL, check_viewer
@@ -89,49 +163,57 @@ def _cmd_run(args: argparse.Namespace) -> int:
             check_viewer(args.connect or DEFAULT_VIEWER_URL)
         except ValueError as exc:
             raise ScenarioError(str(exc)) from None
-    progress = _SimProgress(sc.scenario.duration_s) if sys.stderr.isatty() else None
-    recorder, rrd_tmp, done = None, None, False
-    created = not out.exists()
+    loop = ClosedLoop(sc, seed=args.seed)  # builds the world: a scenario error comes before any output
+    staged = OutputDir(out, RUN_OUTPUTS)  # from here on, any failure leaves nothing behind
+    progress = None
     try:
+        progress = _SimProgress(sc.scenario.duration_s) if sys.stderr.isatty() else None
+        recorder = None
         if record or args.connect is not None:
             from twin.recording import Recorder
 
-            if record:
-                out.mkdir(parents=True, exist_ok=True)
-                # Written under a temporary name and renamed when the run is done: an interrupted
-                # run leaves no half-written recording.rrd.
-                fd, name = tempfile.mkstemp(dir=out, prefix=".recording.rrd.")
-                os.close(fd)
-                rrd_tmp = Path(name)
-            recorder = Recorder(sc, path=rrd_tmp, connect=args.connect)
-        result = ClosedLoop(sc, seed=args.seed).run(progress, recorder)
-        done = True
+            recorder = Recorder(
+                sc, path=staged.path("recording.rrd") if record else None, connect=args.connect
+            )
+        try:
+            result = loop.run(progress, recorder)
+        finally:
+            if recorder is not None:
+                try:
+                    recorder.close()
+                except RuntimeError as exc:  # a live viewer that went away mid-run: say so, keep the file
+                    print(
+                        f"twin: warning: the recording was not fully delivered: {one_line(str(exc))}",
+                        file=sys.stderr,
+                    )
+        if record:
+            os.chmod(staged.path("recording.rrd"), 0o644)
+        write_atomic(staged.path("timeseries.csv"), timeseries_text(result.columns, result.rows))
+        write_atomic(staged.path("summary.json"), summary_text(result.summary))
+        staged.commit()
+    except BaseException:
+        staged.discard()
+        raise
     finally:
-        if recorder is not None:
-            try:
-                recorder.close()
-            except RuntimeError as exc:  # a live viewer that went away mid-run: say so, keep the file
-                print(f"twin: warning: the recording was not fully delivered: {exc}", file=sys.stderr)
-        if rrd_tmp is not None:
-            if done:
-                os.chmod(rrd_tmp, 0o644)
-                os.replace(rrd_tmp, out / "recording.rrd")
-            else:
-                rrd_tmp.unlink(missing_ok=True)
-                if created and not any(out.iterdir()):
-                    out.rmdir()
-    if progress is not None:
-        progress.close()
-    out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "timeseries.csv", timeseries_text(result.columns, result.rows))
-    write_atomic(out / "summary.json", summary_text(result.summary))
+        if progress is not None:
+            progress.close()
     s = result.summary
+    if s.get("status") == "diverged":
+        print(
+            f"twin: the physics diverged at t = {s['diverged_at_s']:.3f} s: "
+            f"{one_line(str(s['divergence']))}; "
+            'the run ended there (summary.json status "diverged")',
+            file=sys.stderr,
+        )
     clearance = "n/a" if s["clearance_m"] is None else f"{s['clearance_m']:.3f} m"
+    nmpc = s["nmpc_ms"]["median"]
     print(
-        f"{s['scenario']} seed {s['seed']}: success={s['success']} reached_goal={s['reached_goal']} "
-        f"collisions={s['collisions']} contacts={s['contacts']} clearance={clearance} "
-        f"cross_track_mean={s['cross_track_m']['mean']:.3f} m nmpc_median={s['nmpc_ms']['median']:.1f} ms "
-        f"failures={s['nmpc_failures']} sim={s['sim_s']:.1f} s realtime={s['realtime_factor']:.0f}x -> {out}"
+        f"{s['scenario']} seed {s['seed']}: status={s.get('status', 'completed')} success={s['success']} "
+        f"reached_goal={s['reached_goal']} collisions={s['collisions']} contacts={s['contacts']} "
+        f"clearance={clearance} cross_track_mean={s['cross_track_m']['mean']:.3f} m "
+        f"nmpc_median={'n/a' if nmpc is None or nmpc != nmpc else f'{nmpc:.1f} ms'} "
+        f"failures={s['nmpc_failures']} sim={s['sim_s']:.1f} s "
+        f"realtime={s['realtime_factor'] or 0:.0f}x -> {one_line(str(out))}"
     )
     return 0
 
@@ -139,10 +221,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_study(args: argparse.Namespace) -> int:
     from twin.study import load_study, run_study
 
-    if args.workers is not None and args.workers < 1:
-        raise ScenarioError(f"--workers {args.workers}: must be >= 1")
     study = load_study(args.study, seeds=args.seeds)
-    out = Path(args.out) if args.out else Path("runs") / "studies" / study.name
+    out = _out_flag(args.out, Path("runs") / "studies" / study.name)
     ray_address = False if args.ray is None else (args.ray or None)
     outcome = run_study(
         study,
@@ -154,7 +234,8 @@ def _cmd_study(args: argparse.Namespace) -> int:
     )
     print(
         f"{study.name}: {outcome.total} runs, {outcome.skipped} already done, {outcome.ran} run now, "
-        f"{outcome.failed} failed, {outcome.lost} lost -> {out}/results.csv, {out}/report.md"
+        f"{outcome.failed} failed, {outcome.lost} lost -> {one_line(str(out))}/results.csv, "
+        f"{one_line(str(out))}/report.md"
     )
     return 1 if outcome.lost else 0
 
@@ -165,11 +246,19 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return cmd_plot(args)
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that a run unwinds and cleans up as on Ctrl-C."""
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise _Terminated
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with a one-line error and exit code 2."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: {message}\n")
+        self.exit(2, f"{self.prog}: {one_line(message)}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -178,7 +267,9 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run the closed loop headless")
     run.add_argument("scenario", help="scenario TOML file")
     run.add_argument("--out", default=None, help="output directory (default runs/<scenario name>)")
-    run.add_argument("--seed", type=int, default=None, help="seed (default: the scenario's)")
+    run.add_argument(
+        "--seed", type=seed_flag, default=None, help=f"seed in [0, {SEED_MAX}] (default: the scenario's)"
+    )
     run.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key"
     )
@@ -194,16 +285,20 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=_cmd_run)
     drive = sub.add_parser("drive", help="open-loop drive at fixed fin frequencies")
     drive.add_argument("scenario", help="scenario TOML file")
-    drive.add_argument("--seconds", type=float, default=20.0, help="simulated seconds (default 20)")
+    drive.add_argument(
+        "--seconds", type=seconds_flag, default=20.0, help="simulated seconds in (0, 3600] (default 20)"
+    )
     drive.add_argument(
         "--fins",
-        type=float,
+        type=fin_flag,
         nargs=2,
         default=(12.0, 11.0),
         metavar=("LEFT", "RIGHT"),
-        help="fin frequencies (Hz)",
+        help="fin frequencies (Hz), within the fins' limit (vehicle.fin_max_hz)",
     )
-    drive.add_argument("--seed", type=int, default=None, help="seed (default: the scenario's)")
+    drive.add_argument(
+        "--seed", type=seed_flag, default=None, help=f"seed in [0, {SEED_MAX}] (default: the scenario's)"
+    )
     drive.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key"
     )
@@ -212,9 +307,14 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("study", help="study TOML file")
     study.add_argument("--out", default=None, help="output directory (default runs/studies/<study name>)")
     study.add_argument(
-        "--workers", type=int, default=None, help="parallel runs (default: the number of cores)"
+        "--workers",
+        type=workers_flag,
+        default=None,
+        help="parallel runs, 1-256 (default: the number of cores)",
     )
-    study.add_argument("--seeds", type=int, default=None, metavar="N", help="only the first N seeds")
+    study.add_argument(
+        "--seeds", type=seeds_flag, default=None, metavar="N", help="only the first N seeds (1-100000)"
+    )
     study.add_argument(
         "--ray",
         nargs="?",
@@ -235,13 +335,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``twin`` command; returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         return args.func(args)
     except ScenarioError as exc:
-        print(f"twin: {exc}", file=sys.stderr)
+        print(f"twin: {one_line(str(exc))}", file=sys.stderr)
         return 2
+    except _Terminated:
+        print("twin: terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
+        print("twin: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -35,6 +35,15 @@ class WrongAnswer(Exception):
     """Something answered, but not as a gRPC server that serves the call; str() says how."""
 
 
+class GrpcStatus(WrongAnswer):
+    """A gRPC server answered the call with a non-zero ``grpc-status`` (``code``, a string as
+    sent, e.g. ``"12"`` UNIMPLEMENTED: it serves no such method)."""
+
+    def __init__(self, message: str, code: str | None) -> None:
+        super().__init__(message)
+        self.code = code
+
+
 # ---------------------------------------------------------------------------------------- HPACK
 
 # RFC 7541 Appendix A: the static table, indices 1..61.
@@ -317,8 +326,11 @@ def _open(host: str, port: int, tls: bool, deadline: float) -> socket.socket:
     return tsock
 
 
-def grpc_call(host: str, port: int, path: str, timeout_s: float, tls: bool = False) -> None:
-    """Make the gRPC call ``path`` (e.g. ``/pkg.Service/Method``) with no request message.
+def grpc_call(
+    host: str, port: int, path: str, timeout_s: float, tls: bool = False, empty_message: bool = False
+) -> None:
+    """Make the gRPC call ``path`` (e.g. ``/pkg.Service/Method``) with no request message, or
+    with one empty (all-default) protobuf message for a unary method (``empty_message``).
 
     Returns when the server answered it with ``grpc-status 0``, all within timeout_s.
 
@@ -343,7 +355,11 @@ def grpc_call(host: str, port: int, path: str, timeout_s: float, tls: bool = Fal
                 ("te", "trailers"),
             )
         )
-        conn.send(PREFACE + frame(SETTINGS, 0, 0) + frame(HEADERS, END_HEADERS | END_STREAM, STREAM, request))
+        if empty_message:  # a length-prefixed message of 0 bytes: uncompressed, length 0
+            body = frame(HEADERS, END_HEADERS, STREAM, request) + frame(DATA, END_STREAM, STREAM, bytes(5))
+        else:
+            body = frame(HEADERS, END_HEADERS | END_STREAM, STREAM, request)
+        conn.send(PREFACE + frame(SETTINGS, 0, 0) + body)
         _, kind, flags, stream = conn.header()
         if kind != SETTINGS or flags & ACK or stream != 0:
             raise WrongAnswer(f"it answered {conn.first_line()!r}, not with an HTTP/2 SETTINGS frame")
@@ -401,5 +417,5 @@ def _await_response(conn: _Connection, path: str) -> None:
             if code != "0":
                 message = fields.get("grpc-message", "")
                 detail = f" ({_shown(message)})" if message else ""
-                raise WrongAnswer(f"the call {path} failed with grpc-status {_shown(code)}{detail}")
+                raise GrpcStatus(f"the call {path} failed with grpc-status {_shown(code)}{detail}", code)
             return

@@ -71,3 +71,130 @@ def terminal_bar(total: float, unit: str, desc: str | None = None, initial: floa
         file=sys.stderr,
         leave=True,
     )
+
+
+NAME_MAX = 255  # bytes in one file name (Linux, macOS)
+PATH_MAX = 4095  # bytes in a whole path
+
+
+def _say(path: Path | str) -> str:
+    from twin.scenario import one_line
+
+    return one_line(str(path))
+
+
+def check_output_path(out: Path, names: Sequence[str], flag: str = "--out") -> None:
+    """Refuse, before any work, an output directory a run could not write: an empty name, a
+    file name over NAME_MAX bytes, a regular file (or a link to nowhere) as the directory or
+    one of its parents, or something that is not a regular file where one of ``names`` would
+    go. Writability is proved by :class:`OutputDir`, which creates its staging directory then.
+
+    Raises:
+        ScenarioError: one line naming the flag, the path and what is wrong.
+    """
+    from twin.scenario import ScenarioError
+
+    text = str(out)
+    if text == "" or text.strip() == "":
+        raise ScenarioError(f"{flag} {text!r}: must name a directory (it is empty)")
+    where = f"{flag} {_say(out)}"
+    for part in out.parts:
+        if len(os.fsencode(part)) > NAME_MAX:
+            size = len(os.fsencode(part))
+            raise ScenarioError(f"{where}: the name {_say(part[:40])}... is {size} bytes; at most {NAME_MAX}")
+    if len(os.fsencode(os.path.abspath(out))) > PATH_MAX:
+        raise ScenarioError(f"{where}: the path is longer than {PATH_MAX} bytes")
+    p = out
+    while True:
+        if os.path.islink(p) and not os.path.exists(p):
+            what = "is" if p == out else f"has {_say(p)}, which is"
+            raise ScenarioError(f"{where}: {what} a link to nowhere (a dangling symlink)")
+        if os.path.lexists(p):
+            if not os.path.isdir(p):
+                if p == out:
+                    raise ScenarioError(f"{where}: exists and is not a directory")
+                raise ScenarioError(f"{where}: its parent {_say(p)} is not a directory")
+            break
+        if p == p.parent:
+            break
+        p = p.parent
+    if os.path.isdir(out):
+        for name in names:
+            q = out / name
+            if os.path.lexists(q) and not os.path.isfile(q):
+                kind = "a directory" if os.path.isdir(q) else "not a regular file"
+                raise ScenarioError(f"{where}: {_say(q)} is {kind}; it is in the way of the run's {name}")
+
+
+class OutputDir:
+    """A run's output directory, staged: every output is written into a hidden temporary
+    directory and moved into place by :meth:`commit`, so a rejected, failed or interrupted run
+    leaves nothing (no half-written file, no temporary, no parent directory it created).
+
+    A new directory appears whole (the staging directory, a sibling, is renamed to it); into
+    an existing one each file is renamed in, replacing the earlier run's copy, and an earlier
+    run's output this run does not write (one of ``names``) is removed, so the directory never
+    mixes two runs.
+    """
+
+    def __init__(self, out: Path, names: Sequence[str], flag: str = "--out") -> None:
+        """Check ``out`` (:func:`check_output_path`) and create the staging directory.
+
+        Raises:
+            ScenarioError: ``out`` cannot be written (one line); nothing is left behind.
+        """
+        from twin.scenario import ScenarioError
+
+        check_output_path(out, names, flag)
+        self.out, self.names = out, tuple(names)
+        self._created: list[Path] = []
+        self._into_existing = os.path.isdir(out)
+        try:
+            if self._into_existing:
+                parent = out
+            else:
+                parent = out.parent
+                missing = []
+                while not os.path.lexists(parent):
+                    missing.append(parent)
+                    parent = parent.parent
+                for d in reversed(missing):
+                    d.mkdir()
+                    self._created.append(d)
+                parent = out.parent
+            self.stage = Path(tempfile.mkdtemp(prefix=".twin-", dir=parent))
+        except OSError as exc:
+            self._remove_created()
+            raise ScenarioError(f"{flag} {_say(out)}: cannot write there: {exc.strerror or exc}") from None
+
+    def path(self, name: str) -> Path:
+        """Where to write output ``name`` now (inside the staging directory)."""
+        return self.stage / name
+
+    def commit(self) -> None:
+        """Move the outputs into ``out``."""
+        if self._into_existing:
+            written = {f.name for f in self.stage.iterdir()}
+            for name in sorted(written):
+                os.replace(self.stage / name, self.out / name)
+            for name in set(self.names) - written:  # an earlier run's, e.g. recording.rrd after --no-record
+                if os.path.isfile(self.out / name):
+                    os.unlink(self.out / name)
+            self.stage.rmdir()
+        else:
+            os.chmod(self.stage, 0o755)  # mkdtemp makes it private; outputs are for sharing
+            os.rename(self.stage, self.out)
+        self._created = []
+
+    def discard(self) -> None:
+        """Remove the staging directory and any parent this run created."""
+        shutil.rmtree(self.stage, ignore_errors=True)
+        self._remove_created()
+
+    def _remove_created(self) -> None:
+        for d in reversed(self._created):
+            try:
+                d.rmdir()
+            except OSError:
+                break  # something else wrote there meanwhile: keep it
+        self._created = []

@@ -39,6 +39,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
+from twin.outputs import check_output_path
 from twin.scenario import ScenarioError
 
 DPI = 120
@@ -190,6 +191,8 @@ def _radii(
 
 def load_run(run_dir: str | Path) -> RunData:
     """Read and check one run's output directory. Raises ScenarioError (one line) on bad input."""
+    if str(run_dir).strip() == "":
+        raise ScenarioError(f"DIR {str(run_dir)!r}: must name a run's output directory (it is empty)")
     run_dir = Path(run_dir)
     if not run_dir.exists():
         raise ScenarioError(f"{run_dir}: no such directory")
@@ -463,8 +466,9 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     a temporary name and renamed, so no half-written figure is ever left.
     """
     run = load_run(run_dir)
-    figures = build_figures(run)
     out_dir = run.run_dir / "figures"
+    check_output_path(out_dir, FIGURE_NAMES, "DIR/figures")  # a file or directory in the way
+    figures = build_figures(run)
     written: list[Path] = []
     try:
         out_dir.mkdir(exist_ok=True)

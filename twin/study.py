@@ -48,19 +48,28 @@ import json
 import math
 import os
 import re
+import shutil
 import signal
 import sys
+import tempfile
 import threading
 import time
-import tomllib
 import traceback
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from twin.outputs import summary_text, terminal_bar, timeseries_text, write_atomic
-from twin.scenario import ScenarioError, _fail, load_scenario, scenario_from_text
+from twin.outputs import check_output_path, summary_text, terminal_bar, timeseries_text, write_atomic
+from twin.scenario import (
+    ScenarioError,
+    _fail,
+    load_scenario,
+    one_line,
+    read_input_file,
+    scenario_from_text,
+    toml_loads,
+)
 
 DEFAULT_FIRST_SEED = 1000
 # Summary fields that measure the machine, not the method: they differ between two runs of
@@ -68,6 +77,11 @@ DEFAULT_FIRST_SEED = 1000
 TIMING_COLUMNS = ("wall_s", "realtime_factor", "nmpc_ms.median", "nmpc_ms.p95", "nmpc_ms.max")
 STUDY_FORMAT = 1
 _REF_FIELDS = ("success_rate", "clearance_m", "travelled_m")  # what the reference table shows
+_REF_RANGES = {"success_rate": (0.0, 1.0), "clearance_m": (-100.0, 100.0), "travelled_m": (0.0, 10_000.0)}
+MAX_SEEDS = 100_000  # seeds in one study
+MAX_CELLS = 10_000  # scenarios x grid cells: every one is loaded and checked before any run
+MAX_RUNS = 1_000_000
+STUDY_OUTPUTS = ("study.json", "results.csv", "cells.csv", "report.md")
 
 
 # ------------------------------------------------------------------------------------ the file
@@ -223,8 +237,8 @@ def _seed_list(src: str, study: dict, seeds_override: int | None) -> tuple[int, 
     if isinstance(seeds, list):
         if "first_seed" in study:
             raise _fail(src, "study.first_seed", first, "only with a seed count (seeds = N), not a list")
-        if not seeds:
-            raise _fail(src, "study.seeds", seeds, "needs at least one seed")
+        if not seeds or len(seeds) > MAX_SEEDS:
+            raise _fail(src, "study.seeds", seeds, f"needs 1 to {MAX_SEEDS} seeds")
         for s in seeds:
             if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s < 2**32:
                 raise _fail(src, "study.seeds", seeds, "seeds must be integers in [0, 2^32)")
@@ -240,8 +254,8 @@ def _seed_list(src: str, study: dict, seeds_override: int | None) -> tuple[int, 
         return out
     if isinstance(seeds, bool) or not isinstance(seeds, int):
         raise _fail(src, "study.seeds", seeds, "must be a seed count (an integer >= 1) or a list of seeds")
-    if seeds < 1:
-        raise _fail(src, "study.seeds", seeds, "must be >= 1")
+    if not 1 <= seeds <= MAX_SEEDS:
+        raise _fail(src, "study.seeds", seeds, f"must be a seed count in [1, {MAX_SEEDS}] or a list of seeds")
     n = seeds if seeds_override is None else seeds_override
     if first + n > 2**32:
         raise _fail(src, "study.seeds", n, f"from first_seed {first}, seeds must stay below 2^32")
@@ -267,21 +281,11 @@ def load_study(path: str | Path, seeds: int | None = None) -> Study:
     Raises:
         ScenarioError: one line naming the file, the key, the value and what is allowed.
     """
-    src = str(path)
-    if seeds is not None and seeds < 1:
-        raise ScenarioError(f"--seeds {seeds}: must be >= 1")
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ScenarioError(f"{src}: no such study file") from None
-    except IsADirectoryError:
-        raise ScenarioError(f"{src}: is a directory, not a study file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"{src}: cannot read: {exc}") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{src}: not valid TOML: {exc}") from None
+    src = one_line(str(path))
+    if seeds is not None and not 1 <= seeds <= MAX_SEEDS:
+        raise ScenarioError(f"--seeds {seeds}: must be an integer in [1, {MAX_SEEDS}]")
+    text = read_input_file(path, "study")
+    raw = toml_loads(text, src)
     _check_keys(src, raw, "", ("study", "fixed", "grid", "report", "reference"))
     study = raw.get("study")
     if not isinstance(study, dict):
@@ -293,8 +297,8 @@ def load_study(path: str | Path, seeds: int | None = None) -> Study:
             src, "study.name", name, "must be a name of letters, digits, '.', '_' or '-' (at most 100)"
         )
     description = study.get("description", "")
-    if not isinstance(description, str):
-        raise _fail(src, "study.description", description, "must be a string")
+    if not isinstance(description, str) or len(description) > 4096:
+        raise _fail(src, "study.description", description, "must be a string of at most 4096 characters")
     files = study.get("scenarios")
     if not isinstance(files, list) or not files or not all(isinstance(f, str) and f for f in files):
         raise _fail(src, "study.scenarios", files, "must be a non-empty array of scenario file paths")
@@ -317,8 +321,21 @@ def load_study(path: str | Path, seeds: int | None = None) -> Study:
             raise _fail(src, f"grid.{k}", values, "values must be distinct")
         if k in fixed:
             raise _fail(src, f"grid.{k}", values, "is also in [fixed]; a key is either fixed or a grid axis")
-    if math.prod(len(v) for v in grid.values()) * len(files) * len(seed_list) > 1_000_000:
-        raise _fail(src, "grid", "...", "more than 1,000,000 runs; split the study")
+    cells = math.prod(len(v) for v in grid.values()) * len(files)
+    if cells > MAX_CELLS:
+        raise _fail(
+            src,
+            "grid",
+            f"[{cells} cells]",
+            f"at most {MAX_CELLS:,} cells (scenarios x grid values); split the study",
+        )
+    if cells * len(seed_list) > MAX_RUNS:
+        raise _fail(
+            src,
+            "study.seeds",
+            len(seed_list),
+            f"{cells} cells x {len(seed_list)} seeds is more than {MAX_RUNS:,} runs; split the study",
+        )
 
     report = raw.get("report", {})
     if not isinstance(report, dict):
@@ -326,7 +343,7 @@ def load_study(path: str | Path, seeds: int | None = None) -> Study:
     _check_keys(src, report, "report", ("x", "reference_label"))
     x_key = report.get("x")
     if x_key is not None:
-        if x_key not in grid:
+        if not isinstance(x_key, str) or x_key not in grid:
             raise _fail(
                 src, "report.x", x_key, "must be one of the grid keys: " + (", ".join(grid) or "none")
             )
@@ -343,6 +360,10 @@ def load_study(path: str | Path, seeds: int | None = None) -> Study:
         p = (base / f).resolve()
         if not p.is_file():
             raise _fail(src, "study.scenarios", f, f"no such scenario file ({p})")
+        try:
+            read_input_file(p, "scenario")  # size, type and encoding, before hashing
+        except ScenarioError as exc:
+            raise ScenarioError(f"{src}: study.scenarios: {exc}") from None
         hashes.append(hashlib.sha256(p.read_bytes()).hexdigest())
         cells = itertools.product(*grid.values()) if grid else [()]
         sc_name = None
@@ -380,8 +401,9 @@ def load_study(path: str | Path, seeds: int | None = None) -> Study:
         for k in _REF_FIELDS:
             if k in r:
                 v = r[k]
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                    raise _fail(src, f"{key}.{k}", v, "must be a finite number")
+                lo, hi = _REF_RANGES[k]
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+                    raise _fail(src, f"{key}.{k}", v, f"must be a number in [{lo:g}, {hi:g}]")
                 values[k] = float(v)
         refs.append(Reference(r["scenario"], tuple(where.items()), values))
 
@@ -449,18 +471,33 @@ def run_job(job: Job) -> dict:
 
 
 def store(out: Path, res: dict) -> None:
-    """Write one job's outputs into ``out/runs/<run id>/``; ``summary.json`` (or ``error.json``)
-    goes last, atomically: its presence is what marks the run as done."""
-    d = out / "runs" / res["run_id"]
-    d.mkdir(parents=True, exist_ok=True)
-    if "error" in res:
-        write_atomic(d / "error.json", json.dumps({"run_id": res["run_id"], "error": res["error"]}) + "\n")
-        return
-    write_atomic(d / "timeseries.csv", res["timeseries"])
-    if res.get("recording") is not None:
-        write_atomic(d / "recording.rrd", res["recording"])
-    write_atomic(d / "summary.json", summary_text(res["summary"]))
-    (d / "error.json").unlink(missing_ok=True)
+    """Write one job's outputs into ``out/runs/<run id>/``: staged in a hidden sibling and moved
+    in, ``summary.json`` (or ``error.json``) last: its presence is what marks the run as done."""
+    runs = out / "runs"
+    runs.mkdir(parents=True, exist_ok=True)
+    d = runs / res["run_id"]
+    stage = Path(tempfile.mkdtemp(prefix=f".{res['run_id'][:40]}.", dir=runs))
+    try:
+        files: list[tuple[str, str | bytes]] = []
+        if "error" in res:
+            files.append(("error.json", json.dumps({"run_id": res["run_id"], "error": res["error"]}) + "\n"))
+        else:
+            files.append(("timeseries.csv", res["timeseries"]))
+            if res.get("recording") is not None:
+                files.append(("recording.rrd", res["recording"]))
+            files.append(("summary.json", summary_text(res["summary"])))
+        for name, data in files:
+            write_atomic(stage / name, data)
+        if not os.path.lexists(d):
+            os.chmod(stage, 0o755)
+            os.rename(stage, d)  # the run directory appears whole
+            return
+        for name, _ in files:  # an earlier attempt's directory (a failed run retried)
+            os.replace(stage / name, d / name)
+        if "error" not in res:
+            (d / "error.json").unlink(missing_ok=True)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 def _done(out: Path, job: Job) -> bool:
@@ -472,6 +509,9 @@ def _clean_temporaries(out: Path) -> None:
     """A study killed mid-write leaves dot-named temporary files; they are never outputs."""
     runs = out / "runs"
     if runs.is_dir():
+        for tmp in runs.glob(".*"):  # a run staged and never moved in
+            if tmp.is_dir() and not tmp.is_symlink():
+                shutil.rmtree(tmp, ignore_errors=True)
         for tmp in runs.glob("*/.*"):
             tmp.unlink(missing_ok=True)
     for tmp in out.glob(".*"):
@@ -512,6 +552,56 @@ def _local(jobs: list[Job], workers: int, on_result: Callable[[dict], None]) -> 
         for proc in list(getattr(pool, "_processes", {}).values()):
             proc.terminate()  # on Ctrl-C or an error: do not wait for the runs in flight
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+RAY_GCS_PROBE = "/ray.rpc.NodeInfoGcsService/GetClusterId"  # a unary call every GCS serves
+RAY_CHECK_S = 5.0
+
+
+def check_ray_address(address: str, timeout_s: float = RAY_CHECK_S) -> None:
+    """``--ray ADDRESS``, checked before anything is written: ``auto``, ``HOST:PORT`` (a
+    cluster's GCS, which must answer a real GCS call within ``timeout_s``: Ray itself would wait
+    for minutes on anything else) or ``ray://HOST:PORT`` (Ray Client; something must listen).
+
+    Raises:
+        ScenarioError: one line naming ``--ray`` and the address.
+    """
+    import socket
+
+    from twin.grpc_probe import GrpcStatus, NoAnswer, WrongAnswer, grpc_call
+
+    if address == "auto":
+        return
+    where = f"--ray {one_line(address)}"
+    m = re.fullmatch(r"(ray://)?(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+):([0-9]{1,5})", address)
+    if m is None or not 1 <= int(m.group(3)) <= 65535:
+        raise ScenarioError(
+            f"{where}: must be nothing (a local Ray), auto, HOST:PORT (a cluster's GCS, e.g. "
+            "10.0.0.5:6379) or ray://HOST:PORT (Ray Client)"
+        )
+    host, port = m.group(2).strip("[]"), int(m.group(3))
+    if m.group(1):
+        try:
+            socket.create_connection((host, port), timeout=timeout_s).close()
+        except OSError as exc:
+            raise ScenarioError(
+                f"{where}: no Ray Client server listens there ({exc.strerror or exc})"
+            ) from None
+        return
+    try:
+        grpc_call(host, port, RAY_GCS_PROBE, timeout_s, empty_message=True)
+    except GrpcStatus as exc:
+        if exc.code == "12":  # UNIMPLEMENTED: a gRPC server, but no GCS (any other code is one)
+            raise ScenarioError(
+                f"{where}: a gRPC server answers there, but not a Ray cluster's GCS"
+            ) from None
+    except (NoAnswer, WrongAnswer) as exc:
+        raise ScenarioError(
+            f"{where}: something listens there but does not answer as a Ray cluster's GCS within "
+            f"{timeout_s:g} s: {one_line(str(exc))}"
+        ) from None
+    except OSError as exc:
+        raise ScenarioError(f"{where}: no Ray cluster listens there ({exc.strerror or exc})") from None
 
 
 class RayMissing(ScenarioError):
@@ -585,8 +675,11 @@ class StudyOutcome:
 def prepare_out(study: Study, out: Path) -> None:
     """Create ``out`` (or check an existing one belongs to this study) and pin ``study.json``."""
     pin = out / "study.json"
-    if out.exists() and not out.is_dir():
-        raise ScenarioError(f"--out {out}: exists and is not a directory")
+    check_output_path(out, STUDY_OUTPUTS)
+    if os.path.lexists(out / "runs") and not os.path.isdir(out / "runs"):
+        raise ScenarioError(
+            f"--out {one_line(str(out))}: runs is not a directory; it is in the way of the runs"
+        )
     if pin.is_file():
         try:
             old = json.loads(pin.read_text(encoding="utf-8"))
@@ -627,6 +720,8 @@ def run_study(
     use_ray = ray_address is not False
     if use_ray:
         _import_ray()  # checked before anything is written
+        if ray_address:
+            check_ray_address(ray_address)
     prepare_out(study, out)
     _clean_temporaries(out)
     # Seed-major order: a study stopped part-way has the same seeds done in every cell, so its
@@ -687,9 +782,11 @@ def collect_rows(study: Study, out: Path) -> list[dict[str, Any]]:
         row.update(dict(cell))
         if (d / "summary.json").is_file():
             summary = json.loads((d / "summary.json").read_text(encoding="utf-8"))
-            row["status"], row["error"] = "ok", None
+            # A run whose physics diverged is a finished run (never a success), marked as such.
+            row["status"] = "diverged" if summary.get("status") == "diverged" else "ok"
+            row["error"] = None
             for k, v in _flatten(summary).items():
-                if k in ("scenario", "seed"):
+                if k in ("scenario", "seed", "status"):
                     continue
                 # A summary field named like a grid key (sensors.sonar.scan_period_s: the period the
                 # sonar really has, the step being whole) keeps the grid's column; it gets its own.

@@ -52,7 +52,7 @@ def _truth(v: Any) -> bool:
 
 def cell_stats(rows: list[dict[str, Any]]) -> dict[str, float]:
     """The report's figures of one cell from its rows (rows of results.csv, as read or as built)."""
-    ok = [r for r in rows if r.get("status") == "ok"]
+    ok = [r for r in rows if r.get("status") in FINISHED]
     n = len(ok)
     succ = sum(_truth(r.get("success")) for r in ok)
     lo, hi = wilson(succ, n)
@@ -87,6 +87,8 @@ def cell_stats(rows: list[dict[str, Any]]) -> dict[str, float]:
     }
 
 
+# Rows whose run finished (a diverged run is a finished, failed outcome; "failed" raised).
+FINISHED = ("ok", "diverged")
 STAT_COLUMNS = (
     "runs", "failed", "successes", "success_rate", "success_lo", "success_hi", "clearance_mean",
     "clearance_std", "clearance_min", "clearance_p5", "travelled_mean", "cross_track_mean",
@@ -284,9 +286,8 @@ def _tracking_lines(out: Path, groups: list[tuple[str, tuple, list[dict]]]) -> l
     """The report's tracking table: per cell, medians over its runs' obstacles."""
     lines = []
     for name, cell, members in groups:
-        per = [
-            o for r in members if r.get("status") == "ok" for o in run_tracking(out / "runs" / r["run_id"])
-        ]
+        finished = [r for r in members if r.get("status") in FINISHED]
+        per = [o for r in finished for o in run_tracking(out / "runs" / r["run_id"])]
         if not per:
             continue
         med = {k: _median([o[k] for o in per]) for k in TRACKING_KEYS}
