@@ -927,12 +927,13 @@ def _check_controller(sc: Scenario) -> None:
         )
 
 
-def _check_vehicle(sc: Scenario) -> None:
-    """Inertias include the added mass, so they cannot be below the model's rigid body's; m11 and
-    m22 may differ by at most MAX_INERTIA_RATIO (their difference is applied explicitly)."""
-    from twin.world import vehicle_rigid_inertia  # compiles the model once per process
+def check_rigid_inertia(sc: Scenario, mass: float, izz: float) -> None:
+    """``vehicle.m11``, ``m22`` >= the model's rigid mass ``mass`` (kg) and ``m33`` >= its rigid
+    yaw inertia ``izz`` (kg m^2): the inertias include the added mass, which cannot be negative.
 
-    mass, izz = vehicle_rigid_inertia()
+    Raises:
+        ScenarioError: one line naming the key.
+    """
     v = sc.vehicle
     for key, value, rigid, unit in (
         ("m11", v.m11, mass, "kg"),
@@ -947,6 +948,14 @@ def _check_vehicle(sc: Scenario) -> None:
                 f"must be >= the model's rigid-body value {rigid:.6g} {unit} (added mass cannot be negative)",
             )
 
+
+def _check_vehicle(sc: Scenario) -> None:
+    """The rigid-body bounds of the inertias, and m11 and m22 within MAX_INERTIA_RATIO of each
+    other (their difference is applied explicitly)."""
+    from twin.world import vehicle_rigid_inertia  # compiles the model once per process
+
+    check_rigid_inertia(sc, *vehicle_rigid_inertia())
+    v = sc.vehicle
     hi, lo = max(v.m11, v.m22), min(v.m11, v.m22)
     if hi > MAX_INERTIA_RATIO * lo:
         key = "m22" if v.m22 >= v.m11 else "m11"

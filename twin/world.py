@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 from twin.fluid import AddedMassSplit
-from twin.scenario import Scenario, ScenarioError
+from twin.scenario import Scenario, check_rigid_inertia
 
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 VEHICLE_XML = MODELS_DIR / "ubvms" / "ubvms.xml"
@@ -213,15 +213,5 @@ def vehicle_rigid_inertia() -> tuple[float, float]:
 
 def _added_mass(model: mujoco.MjModel, sc: Scenario) -> AddedMassSplit:
     mass, izz, _ = rigid_body_inertia(model)
-    v = sc.vehicle
-    for key, value, rigid, unit in (
-        ("m11", v.m11, mass, "kg"),
-        ("m22", v.m22, mass, "kg"),
-        ("m33", v.m33, izz, "kg m^2"),
-    ):
-        if value < rigid - 1e-9:
-            raise ScenarioError(
-                f"{sc.source}: vehicle.{key} = {value:g}: must be >= the model's rigid-body value "
-                f"{rigid:.6g} {unit}"
-            )
-    return AddedMassSplit.from_vehicle(v, mass, izz)
+    check_rigid_inertia(sc, mass, izz)  # as the loader does, for a scenario built in code
+    return AddedMassSplit.from_vehicle(sc.vehicle, mass, izz)
