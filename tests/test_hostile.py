@@ -462,12 +462,18 @@ def test_scenario_names_cannot_leave_runs(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
-def test_a_run_writes_whole_outputs_and_no_temporaries(tmp_path: Path) -> None:
+def test_a_run_writes_whole_outputs_and_no_temporaries(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)  # a run never writes into the working directory (MUJOCO_LOG.TXT, say)
     out = tmp_path / "a" / "b" / "run"
     code, stdout, err = _call(["run", str(POOL_LINE), "--out", str(out), "--set", "scenario.duration_s=0.4"])
     assert code == 0, err
     assert _tree(tmp_path) == [
-        "a", "a/b", "a/b/run", "a/b/run/recording.rrd", "a/b/run/summary.json", "a/b/run/timeseries.csv"
+        "a", "a/b", "a/b/run", "a/b/run/recording.rrd", "a/b/run/summary.json", "a/b/run/timeseries.csv",
+        "cwd",
     ]  # fmt: skip
     assert json.loads((out / "summary.json").read_text())["status"] == "completed"
     # Again into the same directory without a recording: the earlier run's recording goes too.
