@@ -707,3 +707,15 @@ def test_any_set_item_is_loaded_or_refused_in_one_line(item: str) -> None:
         load_scenario(POOL_LINE, _parse_sets([item]))
     except ScenarioError as exc:
         _assert_one_line(str(exc) + "\n")
+
+
+def test_a_bad_mujoco_gl_is_one_line_not_a_traceback(tmp_path: Path) -> None:
+    """MuJoCo refuses an unknown MUJOCO_GL when it is imported; the command says so in one line."""
+    env = {**os.environ, "MUJOCO_GL": "foo"}
+    res = subprocess.run(
+        [sys.executable, "-m", "twin.cli", "run", str(POOL_LINE), "--out", str(tmp_path / "o")],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert res.returncode == 2 and res.stdout == "", res.stderr
+    assert "MUJOCO_GL='foo'" in _assert_one_line(res.stderr)
+    assert list(tmp_path.iterdir()) == []

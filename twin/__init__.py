@@ -14,7 +14,21 @@ import os
 # before anything imports mujoco, which picks its GL backend at import; a user's setting wins.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from typing import TYPE_CHECKING, Any
+
 from twin.scenario import Scenario, ScenarioError, load_scenario
-from twin.sim import Twin
+
+if TYPE_CHECKING:
+    from twin.sim import Twin
 
 __all__ = ["Scenario", "ScenarioError", "Twin", "load_scenario"]
+
+
+def __getattr__(name: str) -> Any:
+    # Twin (and so mujoco) is imported on first use: MuJoCo refuses a bad MUJOCO_GL at import
+    # time, and the `twin` command reports that as one line instead of a traceback.
+    if name == "Twin":
+        from twin.sim import Twin
+
+        return Twin
+    raise AttributeError(f"module 'twin' has no attribute {name!r}")

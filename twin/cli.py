@@ -91,6 +91,18 @@ def seeds_flag(text: str) -> int:
     return int(_number(text, int, 1, MAX_SEEDS, f"an integer in [1, {MAX_SEEDS}]"))
 
 
+def _check_gl() -> None:
+    """MuJoCo reads MUJOCO_GL when it is first imported, and refuses a value it does not know
+    with a RuntimeError: say so as bad input, before anything runs."""
+    try:
+        import mujoco  # noqa: F401
+    except RuntimeError as exc:
+        raise ScenarioError(
+            f"MUJOCO_GL={shown(os.environ.get('MUJOCO_GL', ''))}: {exc}; offscreen rendering here "
+            "needs egl (or osmesa)"
+        ) from None
+
+
 def _out_flag(text: str | None, default: Path) -> Path:
     if text is None:
         return default
@@ -336,6 +348,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     previous = None
+    if args.command != "plot":  # run, drive and study step MuJoCo
+        try:
+            _check_gl()
+        except ScenarioError as exc:
+            print(f"twin: {one_line(str(exc))}", file=sys.stderr)
+            return 2
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, _terminate)
     try:
