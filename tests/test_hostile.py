@@ -174,6 +174,10 @@ def test_work_of_any_accepted_run_is_bounded() -> None:
         + "".join(f"[[obstacles]]\nposition_m = [{i * 0.5 - 2}, 1.0]\n" for i in range(10))
     )
     assert work_estimate(most)["timeseries_values"] == 360_001 * 135  # the README's bound
+    with pytest.raises(
+        ScenarioError, match=r"sensors.camera.rate_hz = 100.0: a rendered camera takes at most 60 Hz"
+    ):
+        scenario_from_text('[scenario]\nname = "r"\n[sensors.camera]\nmode = "rendered"\nrate_hz = 100\n')
     with pytest.raises(ScenarioError, match=r"at most 10 obstacles"):
         scenario_from_text(
             '[scenario]\nname = "more"\n'
@@ -304,6 +308,28 @@ def test_accepted_scenarios_run_to_completion(overrides: dict[str, Any]) -> None
     assert s["status"] in ("completed", "diverged"), s
     assert s["sim_s"] <= 0.6 + 1e-9
     json.loads(json.dumps(s, default=str))
+
+
+def test_the_heaviest_scanning_sonar_runs_to_completion() -> None:
+    """The most pings (1 ms each) with the most rays (50 x 50) at the finest step: bounded."""
+    from twin.loop import ClosedLoop
+
+    sc = load_scenario(
+        POOL_LINE,
+        {
+            "scenario.duration_s": 0.3,
+            "sensors.camera.mode": "ideal",
+            "sensors.sonar.mode": "scanning",
+            "sensors.sonar.range_m": 0.5,
+            "sensors.sonar.ping_overhead_s": 0.0004,
+            "sensors.sonar.rays_h": 50,
+            "sensors.sonar.rays_v": 50,
+            "sensors.sonar.step_deg": 0.1,
+        },
+    )
+    s = ClosedLoop(sc).run().summary
+    assert s["status"] == "completed"
+    assert s["sensors"]["sonar"]["pings"] <= work_estimate(sc)["sonar_pings"] <= 1000 * 0.3 + 1
 
 
 def _hang(signum: int, frame: object) -> None:

@@ -102,6 +102,7 @@ MAX_OBSTACLES = 10
 # step's acceleration, which diverges at any time step beyond 2 (measured: 1.91 stable, 2.09 not).
 MAX_INERTIA_RATIO = 1.9
 MIN_SEGMENT_M = 0.01  # consecutive waypoints closer than this make a zero-length path segment
+MAX_RENDERED_HZ = 60.0  # a real overhead camera's rate at most; every frame is rendered
 MIN_PING_S = 0.001  # a scanning sonar pings at most 1000 times a simulated second
 # timeseries_columns (twin/loop.py): 30 base + 5 arm columns, 10 per obstacle (tests check this).
 _TIMESERIES_BASE_COLUMNS = 35
@@ -849,6 +850,14 @@ def _check_clocks(sc: Scenario) -> None:
 
 def _check_sensors(sc: Scenario) -> None:
     cam = sc.sensors.camera
+    if cam.mode == "rendered" and cam.frame_rate_hz > MAX_RENDERED_HZ:
+        raise _fail(
+            sc.source,
+            "sensors.camera.rate_hz",
+            cam.rate_hz,
+            f"a rendered camera takes at most {MAX_RENDERED_HZ:g} Hz (each frame is rendered and "
+            "searched for the marker, up to 0.5 s a frame here); the ideal camera takes up to 500",
+        )
     if cam.width * 3 != cam.height * 4:
         raise _fail(
             sc.source,
@@ -983,8 +992,9 @@ def _check_path(sc: Scenario) -> None:
 
 def work_estimate(sc: Scenario) -> dict[str, int]:
     """What a run of ``sc`` costs at most, known before it starts: physics steps, control cycles
-    (NMPC solves), NMPC decision variables per solve, camera frames, sonar pings, sonar rays
-    (ray casts), time-series values (rows x columns, 8 bytes each in memory) and recorded frames."""
+    (NMPC solves), NMPC decision variables per solve, camera frames (and how many of them are
+    rendered offscreen and searched for the marker), sonar pings, sonar rays (ray casts),
+    time-series values (rows x columns, 8 bytes each in memory) and recorded frames."""
     dur, dt = sc.scenario.duration_s, sc.physics.timestep_s
     c, son = sc.controller, sc.sensors.sonar
     if son.mode == "scanning":
@@ -1001,6 +1011,11 @@ def work_estimate(sc: Scenario) -> dict[str, int]:
         "control_cycles": cycles,
         "nmpc_variables": c.np * 6 + c.nc * 2,
         "camera_frames": math.floor(dur * sc.sensors.camera.frame_rate_hz) + 1,
+        "rendered_frames": (
+            math.floor(dur * sc.sensors.camera.frame_rate_hz) + 1
+            if sc.sensors.camera.mode == "rendered"
+            else 0
+        ),
         "sonar_pings": pings,
         "sonar_rays": rays,
         "timeseries_values": cycles * columns,
