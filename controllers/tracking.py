@@ -233,8 +233,9 @@ class ObstacleTrack:
 
 
 class ObstacleTracker:
-    """Tracks keyed by id. Ideal sensors deliver obstacle ids (``update``); a real sonar delivers
-    anonymous detections, which ``associate`` assigns to tracks (gated nearest neighbour, one
+    """Tracks keyed by id. A sensor that knows its obstacles' identities can ``update`` by id;
+    the twin's sonars (ideal and scanning alike) deliver anonymous detections, which
+    ``associate`` assigns to tracks (gated nearest neighbour, one
     detection per track, solved as an assignment problem) or starts new tracks from.
 
     Tracks are dropped only on request (``drop_stale``): an obstacle no longer measured keeps a

@@ -261,6 +261,11 @@ class OverheadCamera:
         pose = self.measure_now()
         self._pending.append(PoseMeasurement(t, t + self.params.latency_s, pose))
 
+    @property
+    def next_delivery_s(self) -> float:
+        """When the oldest frame not yet delivered is due (s); inf when none is pending."""
+        return self._pending[0].t_deliver if self._pending else math.inf
+
     def deliver(self, t: float) -> list[PoseMeasurement]:
         """The measurements whose delivery time has come by t (s), oldest first."""
         out = []

@@ -56,6 +56,11 @@ class IdealPoseCamera:
         """Take a frame at time t (s); delivered latency_s later."""
         self._pending.append(PoseMeasurement(t, t + self.latency_s, self.measure_now()))
 
+    @property
+    def next_delivery_s(self) -> float:
+        """When the oldest frame not yet delivered is due (s); inf when none is pending."""
+        return self._pending[0].t_deliver if self._pending else math.inf
+
     def deliver(self, t: float) -> list[PoseMeasurement]:
         """The frames whose delivery time has come by t (s), oldest first."""
         out = []

@@ -220,6 +220,11 @@ class ScanningSonar:
         """Nominal time (s) of the next ping."""
         return (self.pings + 1) * self._ping_time
 
+    @property
+    def next_ping_s(self) -> float:
+        """The nominal time of the next ping (s)."""
+        return (self.pings + 1) * self._ping_time
+
     def step(self, t: float) -> list[Ping]:
         """Fire the pings due by the simulated time ``t`` (s), normally zero or one.
 

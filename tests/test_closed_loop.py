@@ -65,33 +65,38 @@ def test_a_camera_that_never_sees_the_marker_is_reported_not_fatal() -> None:
 
 
 def test_missed_frames_make_the_eso_coast() -> None:
-    """After a pose, a frame without the marker advances the ESO on its model alone."""
-    from controllers.eso import EsoGains, ExtendedStateObserver
+    """After a pose, a frame without the marker advances the autopilot's ESO on its model alone,
+    with the input the autopilot applied itself."""
+    from controllers.autopilot import Autopilot
     from sensors.camera import CameraParams, OverheadCamera
-    from twin.loop import controller_model
+    from twin.loop import autopilot_config
     from twin.sensing import PoseSensing
     from twin.sim import Twin
 
     sc = load_scenario(ROOT / "scenarios" / "paper_curve_1obs.toml")
     tw = Twin(sc)
     tw.reset(0)
-    eso = ExtendedStateObserver(controller_model(sc), EsoGains.bandwidth(3.6, 2.4, 2.4))
-    ps = PoseSensing(sc, tw, eso, seed=0)
-    ps.note_input(0.0, np.array([10.0, 0.0]))
+    ap = Autopilot(autopilot_config(sc, tw.world.fins), sc.path.waypoints, sc.path.desired_speed_mps)
+    ps = PoseSensing(sc, tw, seed=0)
     ps.capture(0.0, tw.truth())
-    ps.deliver(0.05)
-    assert ps.initialised and ps.t_eso == 0.0
+    for m in ps.deliver(0.05):
+        ap.on_pose(m.t_capture, m.pose)
+    assert ap.initialised and ap.t_eso == 0.0
+    cmd = ap.control(0.05)  # the first cycle: an input the ESO integrates over the next interval
+    assert cmd.plan.solved is not None and cmd.wrench[0] > 0.0
     blind = OverheadCamera(tw.model, tw.data, CameraParams(blur_sigma_px=8.0), np.random.default_rng(0))
     ps.close()
     ps.camera = blind
-    u0 = eso.velocity[0]
+    u0 = ap.eso.velocity[0]
     ps.capture(0.1, tw.truth())
-    ps.deliver(0.15)
+    delivered = ps.deliver(0.15)
     blind.close()
-    assert blind.misses == 1
-    assert ps.t_eso == pytest.approx(0.1)  # the ESO moved on to the missed frame's time
-    assert eso.velocity[0] > u0  # coasting under 10 N of surge: the model accelerates it
-    np.testing.assert_allclose(ps.last_pose, tw.truth()[:3], atol=0.005)  # still the last real pose
+    assert blind.misses == 1 and [m.pose for m in delivered] == [None]
+    for m in delivered:
+        ap.on_pose(m.t_capture, m.pose)
+    assert ap.t_eso == pytest.approx(0.1)  # the ESO moved on to the missed frame's time
+    assert ap.eso.velocity[0] > u0  # coasting under the applied surge: the model accelerates it
+    np.testing.assert_allclose(ap.last_pose, tw.truth()[:3], atol=0.005)  # still the last real pose
 
 
 def test_same_seed_same_summary(one_obstacle_run: dict) -> None:
@@ -138,3 +143,51 @@ def test_twin_run_bad_input_exits_2_with_one_line(args, tmp_path) -> None:
     assert res.returncode == 2, res.stderr
     assert len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_any_object_with_the_four_methods_can_be_the_controller() -> None:
+    """A user's controller in the twin's loop: it gets the camera's poses and the sonar's scans
+    (anonymous detections) and returns fin frequencies; the autopilot is not involved."""
+    from controllers.autopilot import Command
+
+    class Hold:
+        """Holds the fins; counts what it is given."""
+
+        def __init__(self) -> None:
+            self.poses: list[tuple[float, object]] = []
+            self.scans: list[tuple[float, list]] = []
+
+        def on_pose(self, t_capture: float, pose: np.ndarray | None) -> None:
+            self.poses.append((t_capture, pose))
+
+        def believed_pose(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+            return None
+
+        def on_scan(self, t: float, detections: list) -> list[int]:
+            self.scans.append((t, detections))
+            return list(range(len(detections)))
+
+        def control(self, t: float) -> Command:
+            pose = self.poses[-1][1] if self.poses else None
+            return Command(
+                fin_hz=(12.0, 11.0), pose_measured=pose if pose is not None else np.full(3, np.nan)
+            )
+
+    sc = load_scenario(
+        ROOT / "scenarios" / "pool_line.toml", {"scenario.duration_s": 6.0, "sensors.camera.mode": "ideal"}
+    )
+    user = Hold()
+    res = ClosedLoop(sc, seed=0, controller=user).run()
+    s = res.summary
+    assert (
+        s["status"] == "completed"
+        and s["nmpc_failures"] == 0
+        and s["nmpc_ms"]["median"] != s["nmpc_ms"]["median"]
+    )
+    assert len(user.poses) == s["sensors"]["camera"]["frames"] == 301  # 50 Hz for 6 s, t = 0 included
+    assert [t for t, _ in user.scans] == pytest.approx([2.0, 4.0, 6.0])  # the ideal sonar every 2 s
+    assert all(len(d) == 1 and len(d[0]) == 3 for _, d in user.scans)  # (x, y, stamp), no true id
+    cols = res.columns
+    assert np.all(res.rows[:, cols.index("fin_left_hz")] == 12.0)
+    assert np.all(np.isnan(res.rows[:, cols.index("obs0_x_est")]))  # it reported no tracks
+    assert s["travelled_m"] > 0.5  # 12 and 11 Hz drive it forward, as twin drive does

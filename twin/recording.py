@@ -311,6 +311,11 @@ class Recorder:
             rec.log(entity, rr.Scalars([row[col], float(data.ctrl[act])]))
         self.rows += 1
 
+    @property
+    def next_frame_s(self) -> float:
+        """When the next camera frame is to be recorded (s)."""
+        return self._next_frame_t
+
     def frame_due(self, t: float) -> bool:
         """True when a camera frame should be recorded at t (s)."""
         return t + 1e-9 >= self._next_frame_t

@@ -1,0 +1,267 @@
+"""The vehicle's software behind one object: what would run on the real UBVMS.
+
+    camera frames ──on_pose──▶ ESO ──┐
+    sonar scans ──on_scan──▶ Kalman tracks (association, start, drop) ──┤
+                                      control(t) ──▶ guidance ──▶ NMPC ──▶ allocation ──▶ Command
+
+The autopilot sees measurements only, each with its time stamp: a camera frame's pose (or None
+for a frame that gave none), and a finished sonar scan's world-frame detections. It keeps its
+own history of the inputs it applied, so the ESO is integrated over each frame interval with
+what was applied then (frames arrive late). ``believed_pose(t)`` is the pose it believes at t,
+which a scanning sonar uses to place its echoes in the world, as a real one does.
+
+It imports NumPy, SciPy, CasADi and filterpy only (through the other controllers/ modules):
+nothing of the twin, the sensors, MuJoCo, OpenCV or Rerun (tests/test_boundaries.py).
+
+Any object with ``on_pose``, ``believed_pose``, ``on_scan`` and ``control`` can stand in for
+it in the twin's loop (``twin.loop.ClosedLoop(scenario, controller=...)``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controllers.allocation import FinMap
+from controllers.eso import EsoGains, ExtendedStateObserver
+from controllers.guidance import SplinePath, horizon_reference, progress_target
+from controllers.model import ModelParams
+from controllers.nmpc import Nmpc, NmpcConfig
+from controllers.tracking import ObstacleTracker, TrackingConfig
+
+# The reference runs this far past the path's end, so the vehicle is not pulled to a stop on
+# the goal (PAPER.md section 7).
+PATH_EXTENSION_M = 5.0
+
+
+@dataclass(frozen=True)
+class AutopilotConfig:
+    """Everything the scenario's ``[controller]`` section sets, resolved (SI units).
+
+    ``track_timeout_s``: a track not updated for this long is dropped (None: never).
+    ``gate_m``: a detection farther than this from every track starts a new one (m).
+    ``obstacle_slots``: how many tracks (the nearest) the NMPC takes.
+    """
+
+    model: ModelParams
+    fins: FinMap
+    eso_gains: EsoGains
+    tracking: TrackingConfig
+    nmpc: NmpcConfig
+    use_eso: bool = True
+    use_prior: bool = True
+    reference_lead_m: float = 0.0
+    gate_m: float = 1.0
+    track_timeout_s: float | None = None
+    obstacle_slots: int = 1
+
+
+def _nan3() -> np.ndarray:
+    return np.full(3, np.nan)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What one control cycle decided on, for metrics and the recording.
+
+    ``x_pred``: (Np + 1, 6) predicted states or None (no solve); ``obstacles_pred`` (m, Np, 2),
+    ``obstacles_now`` (m, 2) and ``r_th`` (m,) are the tracks the NMPC took (m; m; m);
+    ``solved``: the solver's success, None when nothing was solved this cycle.
+    """
+
+    x_pred: np.ndarray | None = None
+    obstacles_pred: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
+    obstacles_now: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    r_th: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    solved: bool | None = None
+    status: str = ""
+    solve_time_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Command:
+    """The output of one control cycle: the fin frequencies to command [left, right] (Hz), the
+    wrench they give [f_u N, f_r N m], the plan, and the estimates it was made from (NaN where
+    a controller has none, e.g. before the first pose): the last measured pose [x m, y m, psi
+    rad], the velocity [u m/s, v m/s, r rad/s], the disturbance estimate [N, N, N m] and the
+    obstacle tracks {id: (position m, velocity m/s, r_th m)}. Only ``fin_hz`` is required."""
+
+    fin_hz: tuple[float, float]
+    wrench: tuple[float, float] = (math.nan, math.nan)
+    plan: Plan = field(default_factory=Plan)
+    pose_measured: np.ndarray = field(default_factory=_nan3)
+    velocity: np.ndarray = field(default_factory=_nan3)
+    disturbance: np.ndarray = field(default_factory=_nan3)
+    tracks: dict[int, tuple[np.ndarray, np.ndarray, float]] = field(default_factory=dict)
+
+
+class Autopilot:
+    """The paper's stack: tanh ESOs, per-obstacle Kalman filters, spline guidance, the CasADi
+    NMPC with the logistic collision cost, and the fin allocation.
+
+    Args:
+        config: the resolved ``[controller]`` settings.
+        waypoints: the planner's [x, y] points (m, world frame).
+        desired_speed_mps: the surge speed along the path (m/s).
+    """
+
+    def __init__(
+        self, config: AutopilotConfig, waypoints: Sequence[Sequence[float]], desired_speed_mps: float
+    ) -> None:
+        self.config = config
+        self.path = SplinePath(waypoints, extension_m=PATH_EXTENSION_M)
+        self.desired_speed_mps = float(desired_speed_mps)
+        self.eso = ExtendedStateObserver(config.model, config.eso_gains)
+        self.tracker = ObstacleTracker(config.tracking)
+        self.nmpc = Nmpc(config.nmpc, config.model, config.fins)
+        self.ts_s = config.nmpc.ts_s
+        self.initialised = False  # a first pose has come
+        self.t_eso = 0.0  # the time the ESO state refers to: the last frame's capture time
+        self.last_pose = np.full(3, np.nan)  # the last measured pose
+        self.t_measured = 0.0  # its capture time
+        self._inputs: list[tuple[float, tuple[float, float]]] = [(0.0, (0.0, 0.0))]  # (since, input)
+        self.held: dict[int, np.ndarray] = {}  # each track's last measured position (no prior)
+        self._tau = np.zeros(2)  # the wrench applied since the last cycle
+        self._freqs = (0.0, 0.0)
+        self._last_ctrl_pose: tuple[np.ndarray, float] | None = None  # last new pose a cycle saw
+        self._diff_vel = np.zeros(3)  # the differentiated-pose velocity (no ESO)
+        self._s_est = 0.0
+        self._s_ref = 0.0
+        self.nmpc.reset()
+
+    # ------------------------------------------------------------------------------ camera
+    def _segments(self, a: float, b: float) -> list[tuple[float, float, float]]:
+        """(f_u, f_r, duration) pieces of the applied input over [a, b] (s); forgets older inputs."""
+        ins = self._inputs
+        while len(ins) > 1 and ins[1][0] <= a:
+            ins.pop(0)
+        out = []
+        for i, (t0, (f_u, f_r)) in enumerate(ins):
+            t1 = ins[i + 1][0] if i + 1 < len(ins) else math.inf
+            lo, hi = max(a, t0), min(b, t1)
+            if hi > lo:
+                out.append((f_u, f_r, hi - lo))
+        return out
+
+    def on_pose(self, t_capture: float, pose: np.ndarray | None) -> None:
+        """A camera frame captured at ``t_capture`` (s) was delivered: its pose [x m, y m, psi
+        rad], or None when the frame gave none (the ESO then coasts over the interval)."""
+        if pose is None:
+            if self.initialised:
+                for f_u, f_r, d in self._segments(self.t_eso, t_capture):
+                    self.eso.coast(f_u, f_r, d)
+                self.t_eso = t_capture
+            return
+        self.last_pose = np.array(pose, dtype=float)
+        self.t_measured = t_capture
+        if not self.initialised:
+            self.eso.reset(*self.last_pose)
+            self.initialised = True
+        elif t_capture > self.t_eso:
+            self.eso.update_segments(*self.last_pose, self._segments(self.t_eso, t_capture))
+        self.t_eso = t_capture
+
+    def believed_pose(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The pose [x m, y m, psi rad] believed at t (s), the last measured one carried to t with
+        the ESO's velocity estimate, and that velocity [u, v, r]; None before the first pose."""
+        if not self.initialised:
+            return None
+        pose, vel = self.last_pose, self.eso.velocity
+        dt = t - self.t_measured
+        if dt > 0.0:
+            c, s = math.cos(pose[2]), math.sin(pose[2])
+            pose = pose + dt * np.array([c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2]])
+        return pose, vel
+
+    # ------------------------------------------------------------------------------- sonar
+    def on_scan(self, t: float, detections: Sequence[tuple[float, float, float]]) -> list[int]:
+        """A sonar scan finished at t (s) with these world-frame detections (x m, y m, stamp s):
+        association to the tracks (gated, one detection a track), Kalman updates, new tracks,
+        then the tracks not updated for ``track_timeout_s`` are dropped.
+
+        Returns:
+            The track id each detection went to, in order (a new id: a new track).
+        """
+        ids = self.tracker.associate(list(detections), self.config.gate_m) if detections else []
+        for oid in ids:
+            self.held[oid] = self.tracker.tracks[oid].position.copy()
+        if self.config.track_timeout_s is not None:
+            for oid in self.tracker.drop_stale(t, self.config.track_timeout_s):
+                self.held.pop(oid, None)
+        return ids
+
+    # ----------------------------------------------------------------------------- control
+    def _nmpc_obstacles(self, xy: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The tracks the NMPC sees (the nearest ``obstacle_slots``): horizon positions (m, Np, 2),
+        current positions (m, 2) and r_th (m,)."""
+        n = self.config.nmpc.horizon
+        ids = sorted(self.tracker.tracks)
+        if not ids:
+            return np.zeros((0, n, 2)), np.zeros((0, 2)), np.zeros(0)
+        pred, now, r_th = self.tracker.horizon(n, ts, self.config.use_prior)
+        if not self.config.use_prior:
+            now = np.array([self.held[i] for i in ids])
+            pred = np.repeat(now[:, None, :], n, axis=1)
+        if len(ids) > self.config.obstacle_slots:
+            keep = np.argsort(np.hypot(now[:, 0] - xy[0], now[:, 1] - xy[1]))[: self.config.obstacle_slots]
+            pred, now, r_th = pred[keep], now[keep], r_th[keep]
+        return pred, now, r_th
+
+    def control(self, t: float) -> Command:
+        """One control cycle at t (s): the state estimate, the path reference, the NMPC, the fin
+        frequencies. Before the first pose the fins stay off."""
+        cfg = self.config
+        n = cfg.nmpc.horizon
+        ts = self.ts_s
+        if not self.initialised:  # no pose yet: the fins stay off
+            plan = Plan(obstacles_pred=np.zeros((0, n, 2)), status="no pose")
+            return Command(self._freqs, (float(self._tau[0]), float(self._tau[1])), plan)
+        meas = self.last_pose
+        if cfg.use_eso:
+            est, vel = self.believed_pose(t)  # type: ignore[misc]
+            x_m, y_m, psi_m = est
+            d_hat = self.eso.disturbance_force
+        else:
+            # Velocities from differentiating the pose: between the two latest frames this cycle
+            # has seen, over their capture times (held if no new frame came).
+            x_m, y_m, psi_m = meas
+            last = self._last_ctrl_pose
+            if last is not None and self.t_measured > last[1]:
+                dp = meas - last[0]
+                dp[2] = (dp[2] + math.pi) % (2.0 * math.pi) - math.pi  # across +-pi
+                dp /= self.t_measured - last[1]
+                cps, sps = math.cos(psi_m), math.sin(psi_m)
+                self._diff_vel = np.array([cps * dp[0] + sps * dp[1], -sps * dp[0] + cps * dp[1], dp[2]])
+            vel = self._diff_vel
+            d_hat = np.zeros(3)
+        if self._last_ctrl_pose is None or self.t_measured > self._last_ctrl_pose[1]:
+            self._last_ctrl_pose = (meas.copy(), self.t_measured)
+        x0 = np.array([x_m, y_m, psi_m, *vel])
+        u_ref = self.desired_speed_mps
+        self._s_est, _ = self.path.closest(x_m, y_m, s_hint=self._s_est)
+        self._s_ref = progress_target(self._s_est, self._s_ref, u_ref * ts, cfg.reference_lead_m)
+        ref3 = self.path.reference(self._s_ref, n + 1, u_ref * ts, psi_near=psi_m)
+        xref = horizon_reference(ref3, u_ref, ts, cfg.model, d_hat[1])
+        self.tracker.predict(t)
+        pred, now, r_th = self._nmpc_obstacles(np.array([x_m, y_m]), ts)
+        res = self.nmpc.solve(x0, d_hat, self._tau, xref, now, pred, r_th, cfg.use_prior)
+        self._freqs = cfg.fins.to_frequencies(*res.u)
+        self._tau = np.array(cfg.fins.to_wrench(*self._freqs))
+        self._inputs.append((float(t), (float(self._tau[0]), float(self._tau[1]))))
+        plan = Plan(res.x_pred, pred, now, r_th, bool(res.success), res.status, res.solve_time_s)
+        tracks = {
+            oid: (tr.position.copy(), tr.velocity.copy(), float(tr.r_th))
+            for oid, tr in self.tracker.tracks.items()
+        }
+        return Command(
+            self._freqs,
+            (float(self._tau[0]), float(self._tau[1])),
+            plan,
+            meas.copy(),
+            np.array(vel, dtype=float),
+            np.array(d_hat, dtype=float),
+            tracks,
+        )
