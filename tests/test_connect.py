@@ -9,7 +9,9 @@ and the URL, and the check returns within its deadline. A headless ``rerun --sav
 from __future__ import annotations
 
 import http.server
+import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -209,6 +211,7 @@ def rerun_server(tmp_path_factory) -> Iterator[int]:
         [RERUN_CLI, "--save", str(live), "--port", str(port)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        start_new_session=True,  # the rerun script starts the real viewer as its child: stop both
     )
     try:
         deadline = time.monotonic() + 30
@@ -221,7 +224,7 @@ def rerun_server(tmp_path_factory) -> Iterator[int]:
                 time.sleep(0.1)
         yield port
     finally:
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
 
 

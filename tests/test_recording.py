@@ -7,7 +7,9 @@ vehicle positions it logged must equal the run's time series file.
 from __future__ import annotations
 
 import csv
+import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -145,6 +147,7 @@ def test_connect_streams_to_a_live_viewer(tmp_path: Path) -> None:
         [RERUN_CLI, "--save", str(live), "--port", str(port)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        start_new_session=True,  # the rerun script starts the real viewer as its child: stop both
     )
     try:
         time.sleep(1.5)
@@ -154,7 +157,7 @@ def test_connect_streams_to_a_live_viewer(tmp_path: Path) -> None:
         assert res.returncode == 0, res.stderr
         time.sleep(1.0)
     finally:
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
     ts = _timeseries(out / "timeseries.csv")
     streamed, saved = _read(live), _read(out / "recording.rrd")
