@@ -334,10 +334,17 @@ def test_pose_filters_the_measurement(gains: EsoGains, psi_bound_deg: float) -> 
     ids=CHANNELS,
 )
 def test_pose_noise_printed_gains(channel: int) -> None:
+    """The absolute bar under noise (sway misses it with or without noise: see the xfail)."""
+    assert correlation(cached_run(PRINTED, 7))[channel] >= 0.7
+
+
+@pytest.mark.parametrize("channel", [0, 1, 2], ids=CHANNELS)
+def test_pose_noise_does_not_degrade_printed_gains(channel: int) -> None:
+    """Robustness, every channel (sway included): the camera's pose noise moves the printed-gain
+    estimate's correlation by at most 0.02 and its RMS error by at most 0.03 of the amplitude."""
     noisy, clean = cached_run(PRINTED, 7), cached_run(PRINTED)
     assert abs(correlation(noisy)[channel] - correlation(clean)[channel]) <= 0.02
     assert rms_ratio(noisy)[channel] <= rms_ratio(clean)[channel] + 0.03
-    assert correlation(noisy)[channel] >= 0.7
 
 
 def test_pose_noise_doubled_bandwidth() -> None:

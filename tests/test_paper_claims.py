@@ -60,29 +60,39 @@ REALISTIC = ()  # the scenario files' own sensors
 @pytest.fixture(scope="module")
 def runs() -> dict:
     jobs = [(name, seed, ov) for name in CROWDED for seed in SEEDS for ov in (IDEAL, NO_PRIOR)]
-    jobs += [("paper_curve_1obs", seed, IDEAL) for seed in (0, 1)]
-    jobs += [("paper_curve_1obs", 0, NO_ESO)]
+    jobs += [("paper_curve_1obs", seed, ov) for seed in SEEDS for ov in (IDEAL, NO_ESO)]
     jobs += [(name, seed, REALISTIC) for name in ("paper_curve_1obs", *CROWDED) for seed in (0, 1)]
     return _run_all(jobs)
 
 
 def test_eso_removes_the_path_error(runs: dict) -> None:
-    """Fig. 5: without the ESO a persistent path error remains (measured 0.295 vs 0.064 m)."""
-    with_eso = runs["paper_curve_1obs", 0, IDEAL].summary["cross_track_m"]["mean"]
-    without = runs["paper_curve_1obs", 0, NO_ESO].summary["cross_track_m"]["mean"]
-    assert without >= 3.0 * with_eso, f"without ESO {without:.3f} m, with {with_eso:.3f} m"
+    """Fig. 5: without the ESO a persistent path error remains, on every seed the README quotes
+    (seeds 0-4: measured 0.036-0.063 m with, 0.216-0.305 m without)."""
+    ratios = {}
+    for seed in SEEDS:
+        with_eso = runs["paper_curve_1obs", seed, IDEAL].summary["cross_track_m"]["mean"]
+        without = runs["paper_curve_1obs", seed, NO_ESO].summary["cross_track_m"]["mean"]
+        ratios[seed] = without / with_eso
+    assert all(r >= 3.0 for r in ratios.values()), f"without / with ESO per seed: {ratios}"
 
 
 @pytest.mark.parametrize("name", CROWDED)
-def test_prior_gives_more_clearance_and_no_lower_success(runs: dict, name: str) -> None:
-    """Table 2's trend over five seeds: the a-priori obstacle prediction keeps the vehicle farther
-    from the obstacles and succeeds at least as often."""
+def test_prior_gives_more_clearance_and_more_successes(runs: dict, name: str) -> None:
+    """Table 2's trend over five seeds: with the a-priori obstacle prediction the vehicle succeeds
+    on at least 4 of 5 seeds and on at least 3 more than without it (measured 5/5 against 0/5),
+    and keeps farther from the obstacles on average."""
     prior = [runs[name, s, IDEAL].summary for s in SEEDS]
     held = [runs[name, s, NO_PRIOR].summary for s in SEEDS]
+    n_prior, n_held = sum(s["success"] for s in prior), sum(s["success"] for s in held)
+    assert n_prior >= 4 and n_prior - n_held >= 3, f"successes: {n_prior}/5 with prior, {n_held}/5 without"
     clear_prior = np.mean([s["clearance_m"] for s in prior])
     clear_held = np.mean([s["clearance_m"] for s in held])
     assert clear_prior > clear_held, f"clearance {clear_prior:.3f} m with prior, {clear_held:.3f} m without"
-    assert sum(s["success"] for s in prior) >= sum(s["success"] for s in held)
+
+
+# An obstacle is "near" while the clearance to it is below this (m): the NMPC's base safety radius
+# r_th is 1 m from the centre, so its evasion happens inside this band.
+NEAR_M = 1.5
 
 
 @pytest.mark.parametrize("sensors", ["ideal", "realistic"])
@@ -91,15 +101,21 @@ def test_prior_gives_more_clearance_and_no_lower_success(runs: dict, name: str) 
 def test_every_paper_scenario_succeeds_and_returns_to_the_path(
     runs: dict, name: str, seed: int, sensors: str
 ) -> None:
-    """The target: success for seeds 0 and 1, and back on the path after each evasion: within
-    20 s of each obstacle's closest approach the path error falls below 10 cm (a third of the
-    hull's radius; away from obstacles it averages 5 cm under the paper's disturbance)."""
+    """The target: success for seeds 0 and 1 (no safety violation; and no physical contact, no
+    NMPC failure), and back on the path after each evasion: within 20 s after the largest path
+    error while near each obstacle, the error falls back below 10 cm (a third of the hull's
+    radius; away from obstacles it averages 5 cm under the paper's disturbance)."""
     run = runs[name, seed, IDEAL if sensors == "ideal" else REALISTIC]
     s = run.summary
-    assert s["success"] and s["collisions"] == 0 and s["contacts"] == 0 and s["nmpc_failures"] == 0
+    assert s["success"] and s["contacts"] == 0 and s["nmpc_failures"] == 0
+    err = np.abs(run.cross_track)
     for i in range(run.clearance.shape[1]):
-        seen = np.isfinite(run.clearance[:, i])
-        k = int(np.nanargmin(np.where(seen, run.clearance[:, i], np.inf)))
-        after = (run.t >= run.t[k]) & (run.t <= run.t[k] + 20.0)
-        assert np.abs(run.cross_track[after]).min() < 0.1, f"obstacle {i}: not back on the path"
-    assert abs(run.cross_track[-1]) < 0.1  # and it arrives on the path
+        near = np.isfinite(run.clearance[:, i]) & (run.clearance[:, i] < NEAR_M)
+        assert near.any(), f"obstacle {i}: never near (the scenario is no conflict)"
+        k = int(np.argmax(np.where(near, err, -np.inf)))  # the largest excursion near it
+        after = (run.t > run.t[k]) & (run.t <= run.t[k] + 20.0)
+        assert after.any() and err[after].min() < 0.1, (
+            f"obstacle {i}: {err[k]:.3f} m off the path at t = {run.t[k]:.1f} s, "
+            f"{err[after].min() if after.any() else float('nan'):.3f} m at best within 20 s"
+        )
+    assert err[-1] < 0.1  # and it arrives on the path
