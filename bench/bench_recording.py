@@ -5,12 +5,18 @@ without one.
 
 Both run in this process on the scenario's own sensors, for ``--seconds`` simulated seconds
 (the goal moved out of reach). Reported: real-time factors, their ratio (target: recording
-slows a run by at most 2x) and the recording's size (target: under 20 MB for 60 s).
+slows a run by at most 2x), the recording's size (target: under 20 MB for 60 s), whether
+``rerun rrd verify`` accepts it, and its chunk count against what Rerun's own optimizer
+(``rerun rrd optimize``) makes of the same file (target: at most 1.5x). How long the file takes
+to load in Rerun's web viewer: ``bench/view_recording.py``.
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -18,6 +24,17 @@ from pathlib import Path
 from twin import load_scenario
 from twin.loop import ClosedLoop
 from twin.recording import Recorder
+
+_BESIDE = Path(sys.executable).parent / "rerun"
+RERUN_CLI = str(_BESIDE) if _BESIDE.exists() else shutil.which("rerun") or "rerun"
+
+
+def chunk_count(rrd: Path) -> int:
+    """Chunks of the file's recording (its blueprint aside), read with Rerun's own reader."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(rrd))
+    return sum(1 for _ in reader.stream(store=reader.recordings()[0]).to_chunks())
 
 
 def _run(path: str, seconds: float, rrd: Path | None) -> float:
@@ -43,10 +60,18 @@ def main() -> None:
         plain = max(_run(args.scenario, args.seconds, None) for _ in range(args.repeats))
         recorded = max(_run(args.scenario, args.seconds, rrd) for _ in range(args.repeats))
         size_mb = rrd.stat().st_size / 1e6
+        verify = subprocess.run([RERUN_CLI, "rrd", "verify", str(rrd)], capture_output=True, text=True)
+        opt = Path(tmp) / "optimized.rrd"
+        subprocess.run(
+            [RERUN_CLI, "rrd", "optimize", str(rrd), "-o", str(opt)], capture_output=True, check=True
+        )
+        ours, best = chunk_count(rrd), chunk_count(opt)
     print(f"scenario {args.scenario}, {args.seconds:g} s simulated, best of {args.repeats}")
     print(f"  --no-record: {plain:6.1f}x real time")
     print(f"  recording:   {recorded:6.1f}x real time, {size_mb:.1f} MB")
     print(f"  slow-down: {plain / recorded:.2f}x (target <= 2x); size target < 20 MB")
+    print(f"  rerun rrd verify: {'ok' if verify.returncode == 0 else 'FAILED: ' + verify.stderr.strip()}")
+    print(f"  chunks: {ours}, rerun rrd optimize makes {best}: {ours / best:.2f}x (target <= 1.5x)")
 
 
 if __name__ == "__main__":

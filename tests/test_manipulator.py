@@ -13,7 +13,7 @@ from conftest import ROOT
 from test_recording import _read
 
 from twin.loop import ClosedLoop, RunResult, timeseries_columns
-from twin.recording import ARM_SERIES, Recorder
+from twin.recording import ARM_BODIES, Recorder, series
 from twin.scenario import ARM_RANGES, ArmTarget, ScenarioError, load_scenario
 from twin.sim import Twin
 from twin.world import ARM_ACTUATORS, VEHICLE_PREFIX
@@ -217,8 +217,9 @@ def test_the_recording_plots_the_arm(runs) -> None:
     ents = _read(rrd)
     n = len(arm.rows)
     t = _col(arm, "t")
-    assert set(ARM_SERIES) == {f"plots/arm/{j}" for j in ARM_ACTUATORS}
-    for entity, col in ARM_SERIES.items():
+    arm_series = {e: cols[0] for e, cols in series(1).items() if e.startswith("plots/arm/")}
+    assert set(arm_series) == {f"plots/arm/{j}" for j in ARM_ACTUATORS}
+    for entity, col in arm_series.items():
         e = ents[entity]
         assert e["static"] and e["rows"] == n + 1, (entity, e["rows"])  # style + one per cycle
         order = np.argsort(e["cols"]["sim_time"])
@@ -228,3 +229,30 @@ def test_the_recording_plots_the_arm(runs) -> None:
         j = entity.rsplit("/", 1)[1]
         target = np.where(t < T_REACH - 1e-6, 0.0, np.where(t < T_STOW - 1e-6, REACH.get(j, 0.0), 0.0))
         np.testing.assert_allclose(vals[:, 1], target, atol=1e-6)  # the commanded target
+
+
+def test_the_recording_moves_the_arm_links(runs) -> None:
+    """The arm bodies' logged world poses follow the schedule: the wrist leaves its stowed place
+    relative to the hull while reaching and comes back after stowing; the hull's own geoms stay."""
+    arm, _, rrd = runs
+    ents = _read(rrd)
+
+    def track(entity: str) -> tuple[np.ndarray, np.ndarray]:
+        e = ents[entity]
+        t = np.array(e["cols"]["sim_time"])
+        xyz = np.array(e["cols"]["Transform3D:translation"], dtype=float).reshape(-1, 3)
+        order = np.argsort(t)
+        return t[order], xyz[order]
+
+    t, hull = track("world/vehicle")
+    for body in ARM_BODIES:
+        tb, _ = track(f"world/arm/{body}")
+        np.testing.assert_allclose(tb, t, atol=1e-6)  # one pose per control cycle
+    _, wrist = track("world/arm/wrist")
+    rel = np.linalg.norm(wrist - hull, axis=1)  # wrist to hull origin (m)
+    stowed = rel[t < T_REACH - 0.1]
+    reached = rel[(t > T_REACH + 2.0) & (t < T_STOW - 0.1)]
+    back = rel[t > T_STOW + 3.0]
+    assert np.ptp(stowed) < 2e-3  # still while stowed
+    assert abs(np.median(reached) - np.median(stowed)) > 0.05  # the reach moves it by centimetres
+    assert abs(np.median(back) - np.median(stowed)) < 0.01  # and stowing brings it back

@@ -32,7 +32,15 @@ from twin.outputs import (
     timeseries_text,
     write_atomic,
 )
-from twin.scenario import MAX_DURATION_S, SEED_MAX, ScenarioError, load_scenario, one_line, shown
+from twin.scenario import (
+    MAX_DURATION_S,
+    SEED_MAX,
+    ScenarioError,
+    load_scenario,
+    one_line,
+    read_input_file,
+    shown,
+)
 
 RUN_OUTPUTS = ("summary.json", "timeseries.csv", "recording.rrd")
 MAX_WORKERS = 256
@@ -164,7 +172,8 @@ class _SimProgress:
 def _cmd_run(args: argparse.Namespace) -> int:
     from twin.loop import ClosedLoop
 
-    sc = load_scenario(args.scenario, _parse_sets(args.set))
+    sets = _parse_sets(args.set)
+    sc = load_scenario(args.scenario, sets)
     out = _out_flag(args.out, Path("runs") / sc.scenario.name)
     check_output_path(out, RUN_OUTPUTS)
     record = not args.no_record
@@ -185,14 +194,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
             from twin.recording import Recorder
 
             recorder = Recorder(
-                sc, path=staged.path("recording.rrd") if record else None, connect=args.connect
+                sc,
+                path=staged.path("recording.rrd") if record else None,
+                connect=args.connect,
+                seed=loop.seed,
+                scenario_text=read_input_file(args.scenario, "scenario"),
+                overrides=sets,
             )
+        result = None
         try:
             result = loop.run(progress, recorder)
         finally:
             if recorder is not None:
                 try:
-                    recorder.close()
+                    recorder.close(result.summary if result is not None else None)
                 except RuntimeError as exc:  # a live viewer that went away mid-run: say so, keep the file
                     print(
                         f"twin: warning: the recording was not fully delivered: {one_line(str(exc))}",

@@ -445,11 +445,17 @@ def run_job(job: Job) -> dict:
             fd, name = tempfile.mkstemp(prefix="twin-study-", suffix=".rrd")
             os.close(fd)
             rrd_path = Path(name)
-            recorder = Recorder(sc, path=rrd_path)
+            recorder = Recorder(
+                sc,
+                path=rrd_path,
+                seed=job.seed,
+                scenario_text=job.scenario_text,
+                overrides=dict(job.overrides),
+            )
         try:
             result = ClosedLoop(sc, seed=job.seed).run(None, recorder)
             if recorder is not None:
-                recorder.close()
+                recorder.close(result.summary)
                 recorder = None
             rrd = rrd_path.read_bytes() if rrd_path is not None else None
         finally:
