@@ -21,11 +21,13 @@ What it measures, in seconds from the moment the page is opened:
 The viewer's state comes from its own ``WebHandle.viewer_state()``, an encoded
 ``GetViewerStateResponse`` of Rerun's viewer-control API, decoded here without a protobuf library.
 
-The Wasm viewer ingests only a little data per painted frame, and a frame on SwiftShader is
-expensive (seconds at 1920x1080 on two busy cores), so the load time grows with the window size
-and with the CPU load of the machine. The viewer also writes thousands of DEBUG lines to the
-console while it compiles its shaders; with DevTools attached (as Playwright is) each one costs a
-stack-trace capture that a user without DevTools does not pay, so ``console.debug`` is silenced.
+The Wasm viewer ingests incoming messages for only ~10 ms per painted frame, and a frame on
+SwiftShader is expensive (seconds at 1920x1080 on two busy cores), so the load time grows with the
+number of chunks in the file, the window size and the CPU load of the machine: a recording of
+thousands of small chunks loads far faster after `rerun rrd optimize --profile live`. The viewer
+also writes thousands of DEBUG lines to the console while it compiles its shaders; with DevTools
+attached (as Playwright is) each one costs a stack-trace capture that a user without DevTools does
+not pay, so ``console.debug`` is silenced.
 ``--disable-gpu`` switches Chromium to software compositing (WebGL stays on SwiftShader): it renders
 the same and ingested about 1.3x faster here. Note that `rerun --serve-web FILE` (rerun 0.46.1)
 keeps a core busy for as long as it serves the file, which on two cores competes with the browser.
