@@ -325,7 +325,7 @@ class ControllerConfig:
         le=20.0,
     )
     eso_lambda: float = _f(1.0, "tanh slope lambda of the ESOs", gt=0.0, le=100.0)
-    kf_accel_std: float = _f(0.04, "KF white-acceleration process noise (m/s^2)", gt=0.0, le=10.0)
+    kf_accel_std: float = _f(0.05, "KF white-acceleration process noise (m/s^2)", gt=0.0, le=10.0)
     kf_meas_std_m: float = _f(0.05, "KF position measurement noise (m)", gt=0.0, le=10.0)
     kf_maneuver_nis: float | None = _f(
         None,
