@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import run_twin
+from conftest import ROOT, run_twin
 from rerun.chunk import RrdReader
 
 from twin.recording import ARM_BODIES, plots, series
@@ -267,7 +267,7 @@ def test_the_recording_says_what_made_it(sixty_second_run) -> None:
     assert run["scenario"] == ["paper_curve_1obs"] and run["seed"] == [0]
     assert json.loads(run["overrides"][0]) == {"scenario.duration_s": "60", "path.goal_tolerance_m": "1e-9"}
     text = ents["docs/scenario"]["cols"]["TextDocument:text"][0][0]
-    assert Path("scenarios/paper_curve_1obs.toml").read_text() in text
+    assert (ROOT / "scenarios/paper_curve_1obs.toml").read_text() in text
     summary_text = ents["docs/summary"]["cols"]["TextDocument:text"][0][0]
     summary = json.loads(summary_text.split("```json\n", 1)[1].rsplit("\n```", 1)[0])
     on_disk = json.loads((rrd.parent / "summary.json").read_text())
