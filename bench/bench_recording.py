@@ -14,27 +14,16 @@ to load in Rerun's web viewer: ``bench/view_recording.py``.
 from __future__ import annotations
 
 import argparse
-import shutil
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 from twin import load_scenario
 from twin.loop import ClosedLoop
-from twin.recording import Recorder
+from twin.recording import Recorder, chunk_count, rerun_cli
 
-_BESIDE = Path(sys.executable).parent / "rerun"
-RERUN_CLI = str(_BESIDE) if _BESIDE.exists() else shutil.which("rerun") or "rerun"
-
-
-def chunk_count(rrd: Path) -> int:
-    """Chunks of the file's recording (its blueprint aside), read with Rerun's own reader."""
-    from rerun.chunk import RrdReader
-
-    reader = RrdReader(str(rrd))
-    return sum(1 for _ in reader.stream(store=reader.recordings()[0]).to_chunks())
+RERUN_CLI = rerun_cli() or "rerun"
 
 
 def _run(path: str, seconds: float, rrd: Path | None) -> float:

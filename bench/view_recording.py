@@ -43,7 +43,6 @@ import argparse
 import contextlib
 import io
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -277,8 +276,9 @@ def free_port() -> int:
 
 def rerun_cli() -> str:
     """The `rerun` of this interpreter's environment, else the one on PATH."""
-    local = Path(sys.executable).parent / "rerun"
-    found = str(local) if local.exists() else shutil.which("rerun")
+    from twin.recording import rerun_cli as find
+
+    found = find()
     if not found:
         raise SystemExit("error: no `rerun` CLI found (pip install rerun-sdk)")
     return found

@@ -10,11 +10,9 @@ from __future__ import annotations
 
 import http.server
 import os
-import shutil
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -24,10 +22,9 @@ import pytest
 
 from twin import cli
 from twin.grpc_probe import HpackDecoder, encode_field
-from twin.recording import check_viewer
+from twin.recording import check_viewer, rerun_cli
 
-_BESIDE = Path(sys.executable).parent / "rerun"
-RERUN_CLI = str(_BESIDE) if _BESIDE.exists() else shutil.which("rerun")
+RERUN_CLI = rerun_cli()
 ROOT = Path(__file__).resolve().parent.parent
 TIMEOUT_S = 1.0
 SLACK_S = 2.0  # a slow, shared machine: the check may overrun its deadline by this much at most

@@ -9,11 +9,9 @@ from __future__ import annotations
 import csv
 import json
 import os
-import shutil
 import signal
 import socket
 import subprocess
-import sys
 import time
 import uuid
 from collections import defaultdict
@@ -24,13 +22,10 @@ import pytest
 from conftest import ROOT, run_twin
 from rerun.chunk import RrdReader
 
-from twin.recording import ARM_BODIES, plots, series
+from twin.recording import ARM_BODIES, chunk_count, plots, rerun_cli, series
 
 SIXTY_S = ("--set", "scenario.duration_s=60", "--set", "path.goal_tolerance_m=1e-9")
-# The `rerun` command that rerun-sdk installs beside this interpreter (make test does not put the
-# virtual environment's bin directory on PATH).
-_BESIDE = Path(sys.executable).parent / "rerun"
-RERUN_CLI = str(_BESIDE) if _BESIDE.exists() else shutil.which("rerun")
+RERUN_CLI = rerun_cli()
 
 
 def _read(path: Path) -> dict[str, dict]:
@@ -287,12 +282,7 @@ def test_rerun_verifies_the_file_and_its_chunks_are_near_optimal(sixty_second_ru
         [RERUN_CLI, "rrd", "optimize", str(rrd), "-o", str(opt)], capture_output=True, timeout=120
     )
     assert res.returncode == 0, res.stderr
-
-    def chunks(p: Path) -> int:
-        reader = RrdReader(str(p))
-        return sum(1 for _ in reader.stream(store=reader.recordings()[0]).to_chunks())
-
-    ours, best = chunks(rrd), chunks(opt)
+    ours, best = chunk_count(rrd), chunk_count(opt)
     assert ours <= 1.5 * best, (ours, best)
 
 

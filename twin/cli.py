@@ -39,6 +39,7 @@ from twin.scenario import (
     load_scenario,
     one_line,
     read_input_file,
+    scenario_from_text,
     shown,
 )
 
@@ -173,7 +174,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from twin.loop import ClosedLoop
 
     sets = _parse_sets(args.set)
-    sc = load_scenario(args.scenario, sets)
+    # Read once: the recording carries the very text the run was loaded from.
+    scenario_text = read_input_file(args.scenario, "scenario")
+    sc = scenario_from_text(scenario_text, str(args.scenario), sets)
     out = _out_flag(args.out, Path("runs") / sc.scenario.name)
     check_output_path(out, RUN_OUTPUTS)
     record = not args.no_record
@@ -198,7 +201,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 path=staged.path("recording.rrd") if record else None,
                 connect=args.connect,
                 seed=loop.seed,
-                scenario_text=read_input_file(args.scenario, "scenario"),
+                scenario_text=scenario_text,
                 overrides=sets,
             )
         result = None

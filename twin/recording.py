@@ -39,6 +39,8 @@ from __future__ import annotations
 import datetime
 import json
 import math
+import shutil
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -264,6 +266,9 @@ def geom_archetype(model: mujoco.MjModel, g: int) -> Any | None:
     colour = [round(255 * float(c)) for c in rgba[:3]]
     pos, quat, size = model.geom_pos[g], model.geom_quat[g], model.geom_size[g]
     q = _xyzw(quat)
+    rot = np.empty(9)
+    mujoco.mju_quat2Mat(rot, quat)
+    rot = rot.reshape(3, 3)
     t = model.geom_type[g]
     if t == mujoco.mjtGeom.mjGEOM_BOX:
         return rr.Boxes3D(
@@ -286,9 +291,7 @@ def geom_archetype(model: mujoco.MjModel, g: int) -> Any | None:
         )
     if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
         # Rerun's capsule runs from its origin along +z; MuJoCo's is centred on the geom.
-        rot = np.empty(9)
-        mujoco.mju_quat2Mat(rot, quat)
-        start = pos - rot.reshape(3, 3)[:, 2] * size[1]
+        start = pos - rot[:, 2] * size[1]
         return rr.Capsules3D(
             translations=[start],
             lengths=[2 * size[1]],
@@ -301,9 +304,7 @@ def geom_archetype(model: mujoco.MjModel, g: int) -> Any | None:
         m = model.geom_dataid[g]
         v0, nv = model.mesh_vertadr[m], model.mesh_vertnum[m]
         f0, nf = model.mesh_faceadr[m], model.mesh_facenum[m]
-        rot = np.empty(9)
-        mujoco.mju_quat2Mat(rot, quat)
-        verts = model.mesh_vert[v0 : v0 + nv] @ rot.reshape(3, 3).T + pos
+        verts = model.mesh_vert[v0 : v0 + nv] @ rot.T + pos
         return rr.Mesh3D(
             vertex_positions=verts, triangle_indices=model.mesh_face[f0 : f0 + nf], albedo_factor=colour
         )
@@ -723,6 +724,21 @@ class Recorder:
                 self._renderer.close()
                 self._renderer = None
             self.rec.disconnect()
+
+
+def rerun_cli() -> str | None:
+    """The ``rerun`` command rerun-sdk installed beside this interpreter, else the one on PATH,
+    else None (``make test`` does not put the virtual environment's bin directory on PATH)."""
+    beside = Path(sys.executable).parent / "rerun"
+    return str(beside) if beside.exists() else shutil.which("rerun")
+
+
+def chunk_count(path: Path) -> int:
+    """The chunks of a .rrd file's recording (its blueprint aside), read with Rerun's own reader."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    return sum(1 for _ in reader.stream(store=reader.recordings()[0]).to_chunks())
 
 
 def viewer_address(url: str) -> tuple[str, int, bool]:
