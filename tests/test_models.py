@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import ROOT, SCENARIOS
 
-from twin import Twin, load_scenario
+from twin import Twin, load_scenario, native
 from twin.scenario import scenario_from_dict
 from twin.sim import mujoco_warnings
 from twin.world import rigid_body_inertia
@@ -19,6 +19,7 @@ RAW_SCENES = [ROOT / "models" / "ubvms" / "scene.xml", ROOT / "models" / "pool" 
 
 @pytest.mark.parametrize("path", RAW_SCENES, ids=lambda p: p.parent.name + "/" + p.name)
 def test_raw_scene_steps_10s_under_random_controls(path) -> None:
+    native.load()  # scene.xml declares the fluid plugin (the vehicle floats in water)
     model = mujoco.MjModel.from_xml_path(str(path))
     data = mujoco.MjData(model)
     rng = np.random.default_rng(0)

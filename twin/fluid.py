@@ -75,6 +75,7 @@ class Current:
     def __init__(self, cfg: CurrentConfig) -> None:
         self._v0 = tuple(cfg.velocity_mps)
         self._amp = tuple(cfg.amplitude_mps)
+        self.period_s = float(cfg.period_s)  # what the native plugin takes (twin.native.fluid_config)
         self._w = 2.0 * math.pi / cfg.period_s
         self.still = all(v == 0.0 for v in (*self._v0, *self._amp))
 

@@ -173,8 +173,7 @@ class ClosedLoop:
     ) -> None:
         sc = scenario
         self.sc = sc
-        self.tw = Twin(sc)
-        self.tw.reset(seed)
+        self.tw = Twin(sc, seed)
         self.seed = self.tw.seed
         # The truth's path, for the metrics (the controller keeps its own).
         self.path = SplinePath(sc.path.waypoints, extension_m=PATH_EXTENSION_M)
@@ -340,8 +339,7 @@ class ClosedLoop:
             ]
             k_next = min(min(due), n_total)
             try:
-                for _ in range(k_next - k):
-                    tw.step()
+                tw.advance_steps(k_next - k)  # one MuJoCo call in plugin mode
             except PhysicsDiverged as exc:  # the run ends here, with what it has so far
                 diverged = exc
                 break

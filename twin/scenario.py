@@ -125,7 +125,7 @@ class ScenarioMeta:
 
 @dataclass(frozen=True)
 class PhysicsConfig:
-    """``[physics]``: the integrator."""
+    """``[physics]``: the time step, the integrator and where the fluid forces are computed."""
 
     timestep_s: float = _f(0.002, "MuJoCo time step (s)", ge=0.0005, le=0.01)
     integrator: str = _f(
@@ -133,6 +133,13 @@ class PhysicsConfig:
         "MuJoCo integrator: euler (fast; exact to < 1 mm for the stowed arm) or rk4 (2.5x slower; "
         "also conserves momentum while the arm moves fast)",
         choices=("euler", "rk4"),
+    )
+    fluid: str = _f(
+        "plugin",
+        "where the fluid forces and obstacle motion are computed: plugin (the native MuJoCo plugins, "
+        "physics in chunks between events) or python (the reference: twin/fluid.py and "
+        "twin/obstacles.py after every physics step)",
+        choices=("plugin", "python"),
     )
 
 

@@ -8,7 +8,9 @@ import math
 import mujoco
 import numpy as np
 
+from twin import native
 from twin.fluid import Current, Disturbance, FluidModel
+from twin.native import obstacles as native_obstacles
 from twin.obstacles import MovingObstacle
 from twin.rng import component_rng
 from twin.scenario import Scenario
@@ -74,6 +76,50 @@ class PhysicsDiverged(RuntimeError):
         return (type(self), (self.time_s, self.reason))
 
 
+# Both bits off skip the passive stage, plugins included.
+_NO_PASSIVE = int(mujoco.mjtDisableBit.mjDSBL_SPRING) | int(mujoco.mjtDisableBit.mjDSBL_DAMPER)
+
+
+def _velocity_divergence(t: float, speed: float, yaw_rate: float, x: float, y: float) -> PhysicsDiverged:
+    return PhysicsDiverged(
+        t,
+        f"the vehicle's velocity left the bounds: speed = {speed:.4g} m/s, "
+        f"yaw rate = {yaw_rate:.4g} rad/s (limits {DIVERGED_SPEED_MPS:g} m/s, "
+        f"{DIVERGED_YAW_RATE_RAD_S:g} rad/s) at x = {x:.4g} m, y = {y:.4g} m",
+    )
+
+
+class NativeObstacle:
+    """An obstacle moved by its "ubvms.obstacle" plugin instance: MovingObstacle's read-outs
+    (``position``, ``velocity``, ``active``, ``activated_at``) from the plugin's state."""
+
+    def __init__(self, twin: Twin, instance: int) -> None:
+        self._twin, self._instance = twin, instance
+
+    def _state(self) -> native_obstacles.ObstacleState:
+        return native_obstacles.obstacle_state(self._twin.model, self._twin.data, self._instance)
+
+    @property
+    def position(self) -> tuple[float, float]:
+        """Position (m, world)."""
+        return self._state().position
+
+    @property
+    def velocity(self) -> tuple[float, float]:
+        """Velocity (m/s, world); zero until active."""
+        return self._state().velocity
+
+    @property
+    def active(self) -> bool:
+        """Whether it has started moving."""
+        return self._state().active
+
+    @property
+    def activated_at(self) -> float | None:
+        """When it started moving (s), None before."""
+        return self._state().activated_at
+
+
 class Twin:
     """The physical world of one scenario.
 
@@ -86,9 +132,18 @@ class Twin:
     fins and adds to whatever they produce.
     """
 
-    def __init__(self, scenario: Scenario) -> None:
+    def __init__(self, scenario: Scenario, seed: int | None = None) -> None:
         self.scenario = scenario
-        self.world: World = build_world(scenario)
+        # physics.fluid = "plugin": the native plugins compute the fluid forces, move the obstacles
+        # and watch contacts and divergence inside mj_step, so the physics runs in chunks.
+        self.native = scenario.physics.fluid == "plugin"
+        self._build(scenario.scenario.seed if seed is None else int(seed))
+        self.reset(self._built_seed)
+
+    def _build(self, seed: int) -> None:
+        """Compile the world; in plugin mode the seed's random draws are plugin attributes."""
+        self.world: World = build_world(self.scenario, seed=seed)
+        self._built_seed = seed
         self.model = self.world.model
         self.data = mujoco.MjData(self.model)
         m = self.model
@@ -113,7 +168,6 @@ class Twin:
             sel = m.geom_bodyid == b
             kind[sel], owner[sel] = _OBSTACLE, i
         self._geom_kind, self._geom_owner = kind, owner
-        self.reset(scenario.scenario.seed)
 
     # ----------------------------------------------------------------- set-up
     def reset(self, seed: int | None = None) -> None:
@@ -121,6 +175,9 @@ class Twin:
         (default: the scenario's seed)."""
         sc = self.scenario
         self.seed = sc.scenario.seed if seed is None else int(seed)
+        if self.native and self.seed != self._built_seed:
+            # The plugins hold the seed's draws as attributes: a new seed is a new model (and data).
+            self._build(self.seed)
         mujoco.mj_resetData(self.model, self.data)
         d = self.data
         x, y, psi, u, v, r = sc.vehicle.initial_state
@@ -132,20 +189,50 @@ class Twin:
         self.disturbance = Disturbance(sc.disturbance, component_rng(self.seed, "disturbance"))
         self.current = Current(sc.current)
         self.fluid = FluidModel(sc.vehicle, self.world.split, self.current, self.disturbance)
-        self.obstacles = [
-            MovingObstacle(ob, component_rng(self.seed, f"obstacle/{sc.obstacle_name(i)}"))
-            for i, ob in enumerate(sc.obstacles)
-        ]
+        self.obstacles: list[MovingObstacle] | list[NativeObstacle]
+        if self.native:
+            w = self.world
+            native_obstacles.reset_monitor(self.model, self.data, w.monitor_instance)
+            self.obstacles = [NativeObstacle(self, i) for i in w.obstacle_instances]
+            # Views into the plugins' states, read after every chunk and every metrics sample.
+            self._diverged_flag = native_obstacles.monitor_divergence_view(
+                self.model, self.data, w.monitor_instance
+            )
+            motion = [
+                native_obstacles.obstacle_motion_view(self.model, self.data, i) for i in w.obstacle_instances
+            ]
+            self._obstacle_order = np.array([2, 3, 0, 1])  # [vx, vy, x, y] -> [x, y, vx, vy]
+            self._obstacle_views = motion
+        else:
+            self.obstacles = [
+                MovingObstacle(ob, component_rng(self.seed, f"obstacle/{sc.obstacle_name(i)}"))
+                for i, ob in enumerate(sc.obstacles)
+            ]
         self._f_u = 0.0
         self._f_r = 0.0
         self._active_pairs: set[tuple[int, int]] = set()
         self._last_touch: dict[tuple[int, int], float] = {}
-        self.contact_counts = {"obstacles": 0, "walls": 0}
-        self.contacts_per_obstacle = [0] * len(self.obstacles)
+        self._contact_counts = {"obstacles": 0, "walls": 0}
+        self._contacts_per_obstacle = [0] * len(self.obstacles)
         # A view into data's bad-acceleration counter (mj_resetData zeroes it), read every step.
         self._bad_acc = self.data.warning[_BAD[2]]
-        self._sync_obstacles()
-        mujoco.mj_forward(self.model, self.data)
+        if not self.native:
+            self._sync_obstacles()
+            mujoco.mj_forward(self.model, self.data)
+            return
+        # The added-mass remainder of the first step uses the acceleration of this forward pass.
+        # The Python reference computes it with no fluid force (its force is written at the first
+        # step), so the plugin gets the same: a pass with the passive stage off (at rest the arm's
+        # joint damping, the only other passive force, is zero), then one with it on, which places
+        # the obstacles for t = 0 (their plugin's passive stage), keeping the first acceleration.
+        m, d = self.model, self.data
+        flags = m.opt.disableflags
+        m.opt.disableflags = flags | _NO_PASSIVE
+        mujoco.mj_forward(m, d)
+        qacc, warm = d.qacc.copy(), d.qacc_warmstart.copy()
+        m.opt.disableflags = flags
+        mujoco.mj_forward(m, d)
+        d.qacc[:], d.qacc_warmstart[:] = qacc, warm
 
     # ----------------------------------------------------------------- inputs
     def set_body_force(self, f_u: float, f_r: float) -> None:
@@ -155,6 +242,8 @@ class Twin:
         if not (math.isfinite(f_u) and math.isfinite(f_r)):
             raise ValueError(f"set_body_force: f_u = {f_u}, f_r = {f_r}: must be finite")
         self._f_u, self._f_r = f_u, f_r
+        if self.native:
+            native.set_body_force(self.model, self.data, self.world.fluid_instance, f_u, f_r)
 
     def set_fin_frequencies(self, left_hz: float, right_hz: float) -> None:
         """Command the left and right ribbon-fin frequencies (Hz), clipped to +-fin_max_hz;
@@ -188,9 +277,26 @@ class Twin:
         """
         if not (seconds >= 0.0 and math.isfinite(seconds)):
             raise ValueError(f"advance: seconds = {seconds}: must be finite and >= 0")
-        n = round(seconds / self.model.opt.timestep)
-        for _ in range(n):
-            self.step()
+        self.advance_steps(round(seconds / self.model.opt.timestep))
+
+    def advance_steps(self, n: int) -> None:
+        """Integrate ``n`` physics steps: in plugin mode one ``mj_step(nstep=n)`` call, nothing in
+        Python per step; in python mode ``n`` calls of :meth:`step`.
+
+        Raises:
+            PhysicsDiverged: see :meth:`step`. In plugin mode it is raised after the chunk, with
+                the time of the first step that went wrong.
+        """
+        if n <= 0:
+            return
+        if not self.native:
+            for _ in range(n):
+                self.step()
+            return
+        t0 = self.data.time
+        mujoco.mj_step(self.model, self.data, nstep=n)
+        if self._bad_acc.number or self._diverged_flag[0]:
+            raise self._native_divergence(t0)
 
     def step(self) -> None:
         """One physics step: fluid forces are applied, MuJoCo steps, obstacles move on.
@@ -201,6 +307,9 @@ class Twin:
                 bounds. The twin is then unusable until :meth:`reset`: a further step raises
                 again or runs on from MuJoCo's reset state.
         """
+        if self.native:
+            self.advance_steps(1)
+            return
         d = self.data
         qpos, qvel, qacc, qfrc = d.qpos, d.qvel, d.qacc, d.qfrc_applied
         dx, dy, dyaw = self._dof
@@ -246,12 +355,20 @@ class Twin:
                 text += f" (DOF {dof} is joint {m.joint(int(m.dof_jntid[dof])).name})"
             return PhysicsDiverged(t_before, "MuJoCo: " + " ".join(text.split()))
         x, y, psi, u, v, r = self.truth()
-        return PhysicsDiverged(
-            float(d.time),
-            f"the vehicle's velocity left the bounds: speed = {math.hypot(u, v):.4g} m/s, "
-            f"yaw rate = {r:.4g} rad/s (limits {DIVERGED_SPEED_MPS:g} m/s, "
-            f"{DIVERGED_YAW_RATE_RAD_S:g} rad/s) at x = {x:.4g} m, y = {y:.4g} m",
-        )
+        return _velocity_divergence(float(d.time), math.hypot(u, v), r, x, y)
+
+    def _monitor(self) -> native_obstacles.MonitorState:
+        return native_obstacles.monitor_state(self.model, self.data, self.world.monitor_instance)
+
+    def _native_divergence(self, t_chunk: float) -> PhysicsDiverged:
+        """The divergence of a chunk that started at ``t_chunk`` (s): MuJoCo's warning (its
+        message has the time of the step that failed) or the monitor's velocity record."""
+        mon = self._monitor()
+        rec = mon.divergence  # the first event of the chunk when set: it survives MuJoCo's reset
+        if rec is not None:
+            return _velocity_divergence(rec.time_s, rec.speed_mps, rec.yaw_rate_rad_s, rec.x_m, rec.y_m)
+        # The monitor keeps the start time of the step MuJoCo reset the data in.
+        return self._divergence(mon.mujoco_reset_s if mon.mujoco_reset_s is not None else t_chunk)
 
     def _sync_obstacles(self) -> None:
         d = self.data
@@ -281,10 +398,10 @@ class Twin:
                 continue  # the same episode, resumed after chatter
             k, i = pair
             if k == _OBSTACLE:
-                self.contact_counts["obstacles"] += 1
-                self.contacts_per_obstacle[i] += 1
+                self._contact_counts["obstacles"] += 1
+                self._contacts_per_obstacle[i] += 1
             else:
-                self.contact_counts["walls"] += 1
+                self._contact_counts["walls"] += 1
         for pair in now:
             self._last_touch[pair] = t
         self._active_pairs = now
@@ -320,7 +437,29 @@ class Twin:
 
     def obstacle_states(self) -> np.ndarray:
         """True obstacle states, one row each: [x m, y m, vx m/s, vy m/s] (world frame)."""
+        if self.native:
+            if not self._obstacle_views:
+                return np.zeros((0, 4))
+            return np.stack(self._obstacle_views)[:, self._obstacle_order]
         return np.array([[*ob.position, *ob.velocity] for ob in self.obstacles]).reshape(-1, 4)
+
+    @property
+    def contact_counts(self) -> dict[str, int]:
+        """Contact episodes so far: {"obstacles": n, "walls": n}."""
+        if self.native:
+            return dict(self._monitor().counts)
+        return dict(self._contact_counts)
+
+    @property
+    def contacts_per_obstacle(self) -> list[int]:
+        """Contact episodes with each obstacle so far."""
+        if self.native:
+            return list(
+                native_obstacles.monitor_state(
+                    self.model, self.data, self.world.monitor_instance
+                ).per_obstacle
+            )
+        return list(self._contacts_per_obstacle)
 
     def disturbance_now(self) -> tuple[float, float, float]:
         """The true tau_d at the current time (N, N, N m), body frame."""
@@ -328,6 +467,10 @@ class Twin:
 
     def in_contact(self) -> bool:
         """Whether the vehicle touches an obstacle or a wall right now."""
+        if self.native:
+            return native_obstacles.monitor_state(
+                self.model, self.data, self.world.monitor_instance
+            ).in_contact
         return bool(self._active_pairs)
 
     def mujoco_warnings(self) -> dict[str, int]:

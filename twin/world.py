@@ -16,7 +16,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from twin.fluid import AddedMassSplit
+from twin import native
+from twin.fluid import AddedMassSplit, Current, Disturbance, FluidModel
+from twin.native import obstacles as native_obstacles
+from twin.rng import component_rng
 from twin.scenario import Scenario, check_rigid_inertia
 
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
@@ -70,6 +73,10 @@ class World:
     obstacle_mocap_ids: tuple[int, ...]
     obstacle_body_ids: tuple[int, ...]
     wall_geom_ids: tuple[int, ...]
+    # physics.fluid = "plugin": the plugin instances (twin/native/); None and () otherwise.
+    fluid_instance: int | None = None
+    obstacle_instances: tuple[int, ...] = ()
+    monitor_instance: int | None = None
 
 
 def _name(local: str) -> str:
@@ -142,13 +149,39 @@ def _add_obstacles(spec: mujoco.MjSpec, sc: Scenario) -> None:
         )
 
 
-def build_world(sc: Scenario) -> World:
-    """Compose and compile the scenario's world.
+def _add_plugins(spec: mujoco.MjSpec, sc: Scenario, seed: int) -> None:
+    """The native plugins (twin/native/): the fluid forces on the hull, one obstacle mover per
+    obstacle and the contact/divergence monitor, with the seed's random draws as attributes,
+    the same draws as the Python reference (twin/fluid.py, twin/obstacles.py) makes."""
+    mass, izz = vehicle_rigid_inertia()  # the attached vehicle's, stowed (equal to the world's)
+    check_rigid_inertia(sc, mass, izz)
+    split = AddedMassSplit.from_vehicle(sc.vehicle, mass, izz)
+    fluid = FluidModel(
+        sc.vehicle,
+        split,
+        Current(sc.current),
+        Disturbance(sc.disturbance, component_rng(seed, "disturbance")),
+    )
+    native.add_fluid_plugin(spec, _name("hull"), native.fluid_config(fluid))
+    bodies = []
+    for i, ob in enumerate(sc.obstacles):
+        name = OBSTACLE_PREFIX + sc.obstacle_name(i)
+        rng = component_rng(seed, f"obstacle/{sc.obstacle_name(i)}")
+        cfg = native_obstacles.obstacle_config(ob, rng, sc.scenario.duration_s, mocap_body=name)
+        native_obstacles.add_obstacle_plugin(spec, name, cfg)
+        bodies.append(name)
+    native_obstacles.add_monitor_plugin(spec, native_obstacles.monitor_config(WALL_NAMES, bodies))
+
+
+def build_world(sc: Scenario, seed: int | None = None) -> World:
+    """Compose and compile the scenario's world; ``seed`` (default the scenario's) gives the
+    random draws of the native plugins (``physics.fluid = "plugin"``).
 
     Raises:
         ScenarioError: the scenario's inertias are below the model's rigid-body values
             (added mass cannot be negative).
     """
+    native_mode = sc.physics.fluid == "plugin"
     spec = mujoco.MjSpec.from_file(str(POOL_XML))
     spec.option.timestep = sc.physics.timestep_s
     spec.option.integrator = INTEGRATORS[sc.physics.integrator]
@@ -159,6 +192,8 @@ def build_world(sc: Scenario) -> World:
     spec.attach(vehicle, frame=frame, prefix=VEHICLE_PREFIX)
     _set_fins(spec, sc)
     _add_obstacles(spec, sc)
+    if native_mode:
+        _add_plugins(spec, sc, sc.scenario.seed if seed is None else int(seed))
     model = spec.compile()
 
     split = _added_mass(model, sc)
@@ -183,6 +218,15 @@ def build_world(sc: Scenario) -> World:
         obstacle_mocap_ids=tuple(int(model.body(b).mocapid[0]) for b in obstacle_bodies),
         obstacle_body_ids=tuple(model.body(b).id for b in obstacle_bodies),
         wall_geom_ids=tuple(model.geom(w).id for w in WALL_NAMES),
+        fluid_instance=native.fluid_instance(model) if native_mode else None,
+        obstacle_instances=tuple(
+            native_obstacles.instance_id(model, b, native_obstacles.OBSTACLE_PLUGIN) for b in obstacle_bodies
+        )
+        if native_mode
+        else (),
+        monitor_instance=native_obstacles.instance_id(model, "ubvms/monitor", native_obstacles.MONITOR_PLUGIN)
+        if native_mode
+        else None,
     )
 
 
