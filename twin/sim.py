@@ -198,11 +198,8 @@ class Twin:
             self._diverged_flag = native_obstacles.monitor_divergence_view(
                 self.model, self.data, w.monitor_instance
             )
-            motion = [
-                native_obstacles.obstacle_motion_view(self.model, self.data, i) for i in w.obstacle_instances
-            ]
-            self._obstacle_order = np.array([2, 3, 0, 1])  # [vx, vy, x, y] -> [x, y, vx, vy]
-            self._obstacle_views = motion
+            index = [native_obstacles.obstacle_state_index(self.model, i) for i in w.obstacle_instances]
+            self._obstacle_index = np.array(index, dtype=np.intp).reshape(-1, 4)
         else:
             self.obstacles = [
                 MovingObstacle(ob, component_rng(self.seed, f"obstacle/{sc.obstacle_name(i)}"))
@@ -437,10 +434,8 @@ class Twin:
 
     def obstacle_states(self) -> np.ndarray:
         """True obstacle states, one row each: [x m, y m, vx m/s, vy m/s] (world frame)."""
-        if self.native:
-            if not self._obstacle_views:
-                return np.zeros((0, 4))
-            return np.stack(self._obstacle_views)[:, self._obstacle_order]
+        if self.native:  # one gather from the plugins' states
+            return self.data.plugin_state[self._obstacle_index]
         return np.array([[*ob.position, *ob.velocity] for ob in self.obstacles]).reshape(-1, 4)
 
     @property

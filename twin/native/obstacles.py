@@ -353,8 +353,10 @@ def monitor_divergence_view(model: mujoco.MjModel, data: mujoco.MjData, instance
     return s[_DIVERGED : _DIVERGED + 1]
 
 
-def obstacle_motion_view(model: mujoco.MjModel, data: mujoco.MjData, instance: int) -> np.ndarray:
-    """A view into the obstacle's state: [vx, vy, x, y] (m/s, m/s, m, m; world), live as the
-    plugin moves it. Valid as long as ``data`` lives."""
-    s = _state(model, data, instance, OBSTACLE_PLUGIN)
-    return s[_VX : _PY + 1]
+def obstacle_state_index(model: mujoco.MjModel, instance: int) -> list[int]:
+    """Indices into ``data.plugin_state`` of the obstacle's [x, y, vx, vy] (m, m/s; world), so
+    that one gather reads every obstacle (Twin.obstacle_states)."""
+    if not 0 <= instance < model.nplugin or int(model.plugin[instance]) != _slot(OBSTACLE_PLUGIN):
+        raise ValueError(f"plugin instance {instance} is not a {OBSTACLE_PLUGIN} instance")
+    adr = int(model.plugin_stateadr[instance])
+    return [adr + _PX, adr + _PY, adr + _VX, adr + _VY]
