@@ -209,27 +209,39 @@ class ExtendedStateObserver:
         psi_hat, zeta, chi = self._psi_hat, self._zeta_rel, self._chi_rel
         u, v, r, a_u, a_v, a_r = self._u, self._v, self._r, self._a_u, self._a_v, self._a_r
         tau = self._t_since  # time since the last measurement at the start of the sub-step
+        # The model's coefficients, evaluated once: the same products in the same order as
+        # written out per sub-step (bit for bit), without the attribute look-ups.
+        c_uv = (p.m11 - p.m22) / p.m33
+        c_r = p.d33 / p.m33
+        c_vr = p.m22 / p.m11
+        c_u = p.d11 / p.m11
+        c_ur = p.m11 / p.m22
+        c_v = p.d22 / p.m22
+        psi_m = self._psi_m
+        if meas is not None:
+            rate_psi, rate_zeta, rate_chi = meas
+        tanh = math.tanh
         for _ in range(n):
             if meas is None:
                 k_psi = k_zeta = k_chi = 0.0
             else:
                 # Errors against the interpolated measurement; the heading error is wrapped so a
                 # measurement jumping from +pi to -pi is a small error, not a 2 pi kick.
-                e_psi = _wrap(psi_hat - (self._psi_m + meas[0] * tau))
-                e_zeta = zeta - meas[1] * tau
-                e_chi = chi - meas[2] * tau
-                k_psi = math.tanh(lam * e_psi)
-                k_zeta = math.tanh(lam * e_zeta)
-                k_chi = math.tanh(lam * e_chi)
+                e_psi = _wrap(psi_hat - (psi_m + rate_psi * tau))
+                e_zeta = zeta - rate_zeta * tau
+                e_chi = chi - rate_chi * tau
+                k_psi = tanh(lam * e_psi)
+                k_zeta = tanh(lam * e_zeta)
+                k_chi = tanh(lam * e_chi)
             # Model terms use the observer's own velocity estimates (the vehicle measures pose only).
             psi_dot = r - l1 * k_psi
-            r_dot = a_r - l2 * k_psi + (p.m11 - p.m22) / p.m33 * u * v - p.d33 / p.m33 * r + in_r
+            r_dot = a_r - l2 * k_psi + c_uv * u * v - c_r * r + in_r
             a_r_dot = -l3 * k_psi
             zeta_dot = u - l4 * k_zeta
-            u_dot = a_u - l5 * k_zeta + p.m22 / p.m11 * v * r - p.d11 / p.m11 * u + in_u
+            u_dot = a_u - l5 * k_zeta + c_vr * v * r - c_u * u + in_u
             a_u_dot = -l6 * k_zeta
             chi_dot = v - l7 * k_chi
-            v_dot = a_v - l8 * k_chi - p.m11 / p.m22 * u * r - p.d22 / p.m22 * v
+            v_dot = a_v - l8 * k_chi - c_ur * u * r - c_v * v
             a_v_dot = -l9 * k_chi
             psi_hat += h * psi_dot
             zeta += h * zeta_dot
