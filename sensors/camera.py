@@ -1,7 +1,7 @@
 """The overhead pose camera: offscreen-rendered frames -> ArUco marker -> (x, y, psi).
 
 The pool's camera (`overhead` in models/pool/pool.xml) looks straight down. Frames are
-rendered by MuJoCo (``mujoco.Renderer``, EGL on the CPU) at the camera's resolution; the
+rendered by MuJoCo's OpenGL renderer (EGL on the CPU) at the camera's resolution; the
 pose comes from the image alone: OpenCV finds the vehicle's ArUco marker (DICT_4X4_50 id 0,
 0.4 m, on top of the hull; see models/ubvms/ubvms.xml),
 refines its corners from the marker's contour,
@@ -18,12 +18,25 @@ frustum that is exactly that window of the full image (pixel for pixel), which c
 fraction of a full frame on a CPU renderer. A frame whose ROI misses the marker falls back
 to the full frame at once (counted in ``full_frames``).
 
+Rendering cost. On the CPU renderer (Mesa llvmpipe) a tracking-window frame's cost is the
+triangles drawn, hardly the pixels: at the model's 28 x 16 facets a thruster cylinder 6 px wide
+cost half as much as the whole textured floor under the window. Each image size has its own GL and
+MuJoCo render context (``_View``) whose round geoms (spheres, ellipsoids, cylinders, capsules)
+are tessellated only as finely as this camera resolves them: every facet within
+``outline_tol_px`` (1 px) of the true outline at the camera's scale (``camera_tessellation``:
+14 x 8 in the 14 x 13 m pool). Boxes keep the model's subdivision (``box_quads`` = 0), so the
+marker is drawn pixel for pixel as before and the poses do not change (tests/test_camera.py).
+The context's offscreen buffer is the image's own size, the scene skips sites, and the frame,
+its grey image and its noise live in preallocated buffers. The detector drops candidate
+contours that are too short or too long to be the marker (``_CONTOUR_SIDES``).
+
 Measurements are stamped with their capture time and delivered ``latency_s`` later; a frame
 in which the marker is not found is delivered as a miss (pose None): the ESO coasts.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -40,6 +53,23 @@ MARKER_SIZE_M = 0.4  # black square, border included (models/ubvms/ubvms.xml)
 MARKER_CELLS = 6  # 4 x 4 bits + a one-cell border
 MARKER_SITE = "ubvms/marker"
 CAMERA_NAME = "overhead"
+# Geoms MuJoCo draws from its built-in tessellated meshes (vis.quality numslices x numstacks).
+_ROUND_GEOMS = frozenset(
+    int(t)
+    for t in (
+        mujoco.mjtGeom.mjGEOM_SPHERE,
+        mujoco.mjtGeom.mjGEOM_CAPSULE,
+        mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+        mujoco.mjtGeom.mjGEOM_CYLINDER,
+    )
+)
+# The detector's candidates: a marker's outline has 4 x side contour points when its edges run
+# along the pixel rows, 2 sqrt(2) x side at 45 degrees (the marker plane is parallel to the
+# image: it has the same side everywhere). Contours outside [2, 8] sides (noise specks, the
+# marker's own cells, the floor's tile lines) are dropped before the polygon fit; the marker
+# never is. Measured: the same corners as OpenCV's defaults in all of 2000 tracking-window frames
+# (noise 2-15 grey levels, blur 0-1.5 px, the 14 x 13 and 8 x 4 m pools), 1.4x-10x faster.
+_CONTOUR_SIDES = (2.0, 8.0)
 
 
 def current_kinematics(model: mujoco.MjModel, data: mujoco.MjData, scratch: mujoco.MjData) -> mujoco.MjData:
@@ -78,6 +108,157 @@ def overhead_scene(
     flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
 
 
+def camera_tessellation(
+    model: mujoco.MjModel, now: mujoco.MjData, cam_id: int, focal_px: float, tol_px: float
+) -> tuple[int, int]:
+    """(numslices, numstacks) that draw every round geom the camera sees within ``tol_px`` of its
+    true outline; never finer than the model's own ``vis.quality``; ``tol_px`` = 0 keeps it.
+
+    A facet spanning the angle d leaves a chord r (1 - cos(d / 2)) inside a circle of radius r
+    (px): the geom with the largest radius in pixels, seen from the camera at its current height
+    (``now``: its kinematics), decides d. Slices span 2 pi, stacks pi (even: MuJoCo's half
+    spheres and caps take numstacks / 2).
+    """
+    q = model.vis.quality
+    slices, stacks = int(q.numslices), int(q.numstacks)
+    if tol_px <= 0.0:
+        return slices, stacks
+    cam_z = float(now.cam_xpos[cam_id][2])
+    opt = mujoco.MjvOption()
+    r_px = 0.0
+    for g in range(model.ngeom):
+        kind, group = int(model.geom_type[g]), int(model.geom_group[g])
+        if kind not in _ROUND_GEOMS or not (0 <= group < len(opt.geomgroup) and opt.geomgroup[group]):
+            continue
+        size = model.geom_size[g]
+        r = float(max(size)) if kind == mujoco.mjtGeom.mjGEOM_ELLIPSOID else float(size[0])
+        dist = cam_z - (float(now.geom_xpos[g][2]) + float(model.geom_rbound[g]))
+        if dist > 0.0:
+            r_px = max(r_px, r * focal_px / dist)
+    if r_px <= tol_px:
+        step = math.pi
+    else:
+        step = 2.0 * math.acos(1.0 - tol_px / r_px)
+    need_slices = max(8, math.ceil(2.0 * math.pi / step))
+    need_stacks = max(4, 2 * math.ceil(math.pi / (2.0 * step)))
+    return min(slices, need_slices), min(stacks, need_stacks)
+
+
+class _View:
+    """One image size of the overhead camera: its own GL context, render context (offscreen
+    buffer of exactly this size, the camera's tessellation), scene and preallocated buffers.
+
+    ``render`` leaves the frame in ``rgb_up`` (RGB, bottom row first, as OpenGL reads it out);
+    ``grey`` turns it into the top-down grey image the detector sees.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        cam_id: int,
+        width: int,
+        height: int,
+        tessellation: tuple[int, int],
+        box_quads: int = 0,
+    ) -> None:
+        self.width, self.height = width, height
+        self._model = model
+        self._gl = self._con = None
+        # The render context's own copy of the model's visual settings: the twin's model (and the
+        # recording's renderer) keep theirs.
+        vis = copy.copy(model)
+        vis.vis.global_.offwidth, vis.vis.global_.offheight = width, height
+        vis.vis.quality.numslices, vis.vis.quality.numstacks = tessellation
+        if box_quads > 0:
+            vis.vis.quality.numquads = box_quads
+        self._gl = mujoco.GLContext(width, height)
+        self._gl.make_current()
+        self._con = mujoco.MjrContext(vis, mujoco.mjtFontScale.mjFONTSCALE_100)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
+        self.scene = mujoco.MjvScene(model, maxgeom=model.ngeom + 100)
+        flags = self.scene.flags
+        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
+        self._option = mujoco.MjvOption()  # geom groups 0-2: pool, floor, vehicle visuals
+        self._option.sitegroup[:] = 0  # sites are the modeller's markers, not surfaces
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = cam_id
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self.rgb_up = np.empty((height, width, 3), dtype=np.uint8)
+        self._grey_up = np.empty((height, width), dtype=np.uint8)
+        self.grey_buf = np.empty((height, width), dtype=np.uint8)
+        # The sensor model's buffers (OverheadCamera._degrade), allocated on first use.
+        self._bufs: dict[str, np.ndarray] = {}
+
+    def _buf(self, name: str, dtype: type) -> np.ndarray:
+        b = self._bufs.get(name)
+        if b is None:
+            b = self._bufs[name] = np.empty((self.height, self.width), dtype=dtype)
+        return b
+
+    @property
+    def blur_buf(self) -> np.ndarray:
+        return self._buf("blur", np.uint8)
+
+    @property
+    def noise64(self) -> np.ndarray:
+        return self._buf("noise64", np.float64)
+
+    @property
+    def noise32(self) -> np.ndarray:
+        return self._buf("noise32", np.float32)
+
+    def render(
+        self, now: mujoco.MjData, window: tuple[int, int, int, int] | None, full_size: tuple[int, int]
+    ) -> np.ndarray:
+        """Render ``now`` (kinematics current); ``window`` = (col0, row0, cols, rows) of the full
+        image of ``full_size`` = (width, height), or None for the whole image."""
+        mujoco.mjv_updateScene(
+            self._model, now, self._option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL, self.scene
+        )
+        if window is not None:
+            c0, r0, cols, rows = window
+            w, h = full_size
+            for cam in self.scene.camera:
+                top = cam.frustum_top  # at the near plane; the full image spans [-top, top] vertically
+                pix = 2.0 * top / h
+                left = -top * w / h + c0 * pix
+                right = left + cols * pix
+                cam.frustum_center = 0.5 * (left + right)
+                cam.frustum_width = 0.5 * (right - left)  # MuJoCo's frustum width is the half-width
+                cam.frustum_top = top - r0 * pix
+                cam.frustum_bottom = top - (r0 + rows) * pix
+        self._gl.make_current()
+        mujoco.mjr_render(self._rect, self.scene, self._con)
+        mujoco.mjr_readPixels(self.rgb_up, None, self._rect, self._con)
+        return self.rgb_up
+
+    def rgb(self) -> np.ndarray:
+        """The last frame, top row first (a new array)."""
+        return np.flipud(self.rgb_up).copy()
+
+    def grey(self) -> np.ndarray:
+        """The last frame as 8-bit grey, top row first (``grey_buf``, overwritten every frame)."""
+        cv2.cvtColor(self.rgb_up, cv2.COLOR_RGB2GRAY, dst=self._grey_up)
+        cv2.flip(self._grey_up, 0, dst=self.grey_buf)
+        return self.grey_buf
+
+    def close(self) -> None:
+        """Free the render context (with its GL context current), then the GL context."""
+        if self._con is not None and self._gl is not None:
+            with self._gl.as_current():
+                self._con.free()
+        self._con = None
+        if self._gl is not None:
+            self._gl.free()
+            self._gl = None
+
+    def __del__(self) -> None:
+        self.close()
+
+
 def marker_pattern(marker_id: int = MARKER_ID) -> np.ndarray:
     """The marker's cells as OpenCV draws them: (6, 6) bool, True = black, row 0 = top."""
     d = cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY)
@@ -95,6 +276,14 @@ class CameraParams:
     image_noise_std: float = 2.0  # Gaussian pixel noise (8-bit grey levels)
     blur_sigma_px: float = 0.0  # Gaussian optical blur (px); 0 = sharp
     roi_px: int = 128  # least side of the tracking window (px); 0 = always the full frame
+    # Round geoms drawn within this many px of their true outline (camera_tessellation); 0 = the
+    # model's own tessellation. The marker (boxes) is drawn the same either way.
+    outline_tol_px: float = 1.0
+    # Subdivisions of a box face per side (MuJoCo's numquads; they carry the per-vertex lighting
+    # of the spot light over large faces); 0 = the model's (4). 1 draws a tracking window about
+    # 1.5 ms faster here but moves grey levels by up to 1 on the marker: poses change by up to
+    # 0.3 mm in 1 frame of 10, the same statistics over 20 held-out runs (the default keeps them).
+    box_quads: int = 0
 
 
 class OverheadCamera:
@@ -129,24 +318,19 @@ class OverheadCamera:
         # +z with y down.
         self._r_world_cv = now.cam_xmat[cam_id].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
         self.plane_z = float(now.site_xpos[site_id][2])  # the vehicle's known depth: the marker plane
-        det_params = cv2.aruco.DetectorParameters()
-        # Corners from lines fitted to the marker's contour: with cells about 5 px wide a sub-pixel
-        # corner window reaches into the neighbouring cells. Measured over 40 random poses at
-        # 1280 x 960 in the 14 x 13 m pool: 0.39 mm / 0.15 deg RMS (contour), 2.5 mm / 1.03 deg
-        # (CORNER_REFINE_SUBPIX), 1.8 mm / 0.45 deg (none).
-        det_params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_CONTOUR
-        self._detector = cv2.aruco.ArucoDetector(
-            cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY), det_params
-        )
-        self._full = mujoco.Renderer(model, h, w)
         # The window must hold the marker at any heading with a margin for the detector: at
         # least 2 sqrt(2) marker sides (its diagonal twice). A camera closer to the water (a
-        # small pool) sees a bigger marker and gets a bigger window.
+        # small pool) sees a bigger marker and gets a bigger window. The marker plane is parallel
+        # to the image: the marker has this size anywhere in the image.
         self.marker_px = MARKER_SIZE_M * self.focal_px / (self._cam_pos[2] - self.plane_z)
         need = math.ceil(2.0 * math.sqrt(2.0) * self.marker_px) + 16
         roi = min(max(params.roi_px, need), w, h) if params.roi_px > 0 else 0
         self._roi_side = roi
-        self._roi = mujoco.Renderer(model, roi, roi) if roi > 0 else None
+        self.tessellation = camera_tessellation(model, now, cam_id, self.focal_px, params.outline_tol_px)
+        self._full = _View(model, cam_id, w, h, self.tessellation, params.box_quads)
+        self._roi = _View(model, cam_id, roi, roi, self.tessellation, params.box_quads) if roi > 0 else None
+        self._full_detector = self._make_detector(max(w, h))
+        self._roi_detector = self._make_detector(roi) if roi > 0 else None
         self._last_px: np.ndarray | None = None  # last marker centre (px), where the ROI goes
         self._pending: deque[PoseMeasurement] = deque()
         self.frames = 0
@@ -154,45 +338,66 @@ class OverheadCamera:
         self.misses = 0
         self.full_frames = 0
 
+    def _make_detector(self, image_side_px: int) -> cv2.aruco.ArucoDetector:
+        """The ArUco detector for images whose larger side is ``image_side_px``."""
+        det_params = cv2.aruco.DetectorParameters()
+        # Corners from lines fitted to the marker's contour: with cells about 5 px wide a sub-pixel
+        # corner window reaches into the neighbouring cells. Measured over 40 random poses at
+        # 1280 x 960 in the 14 x 13 m pool: 0.39 mm / 0.15 deg RMS (contour), 2.5 mm / 1.03 deg
+        # (CORNER_REFINE_SUBPIX), 1.8 mm / 0.45 deg (none).
+        det_params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_CONTOUR
+        # Candidate contours that cannot be the marker are dropped before the polygon fit
+        # (OpenCV's limits are these rates times the image's larger side).
+        lo, hi = (n * self.marker_px / image_side_px for n in _CONTOUR_SIDES)
+        det_params.minMarkerPerimeterRate = max(det_params.minMarkerPerimeterRate, lo)
+        det_params.maxMarkerPerimeterRate = min(det_params.maxMarkerPerimeterRate, hi)
+        return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY), det_params)
+
     # ------------------------------------------------------------------ frames
 
-    def _render(self, renderer: mujoco.Renderer, window: tuple[int, int, int, int] | None) -> np.ndarray:
-        """Render the camera; ``window`` = (col0, row0, cols, rows) of the full image, or None."""
-        overhead_scene(renderer, self.model, self.data, self._scratch, self._cam_id)
-        if window is not None:
-            c0, r0, cols, rows = window
-            h, w = self.params.height, self.params.width
-            for cam in renderer.scene.camera:
-                top = cam.frustum_top  # at the near plane; the full image spans [-top, top] vertically
-                pix = 2.0 * top / h
-                left = -top * w / h + c0 * pix
-                right = left + cols * pix
-                cam.frustum_center = 0.5 * (left + right)
-                cam.frustum_width = 0.5 * (right - left)  # MuJoCo's frustum width is the half-width
-                cam.frustum_top = top - r0 * pix
-                cam.frustum_bottom = top - (r0 + rows) * pix
-        return renderer.render()
+    def _frame(self, view: _View, window: tuple[int, int, int, int] | None) -> _View:
+        """Render ``view`` of the current state; ``window`` = (col0, row0, cols, rows) of the full
+        image, or None for the whole image."""
+        now = current_kinematics(self.model, self.data, self._scratch)
+        view.render(now, window, (self.params.width, self.params.height))
+        return view
+
+    def render(self, window: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """The frame as the camera sees it (RGB, uint8, a new array), without noise: the whole
+        image, or a ``window`` (col0, row0, cols, rows) of the tracking window's size."""
+        if window is None:
+            return self._frame(self._full, None).rgb()
+        if self._roi is None or window[2:] != (self._roi_side, self._roi_side):
+            raise ValueError(f"window {window}: the tracking window is {self._roi_side} px square")
+        return self._frame(self._roi, window).rgb()
 
     def render_full(self) -> np.ndarray:
-        """The whole frame as the camera sees it (RGB, uint8), without noise: for recordings."""
-        return self._render(self._full, None).copy()
+        """The whole frame as the camera sees it (RGB, uint8), without noise."""
+        return self.render(None)
 
-    def _degrade(self, rgb: np.ndarray) -> np.ndarray:
-        """Optics and sensor: blur, then Gaussian pixel noise, as an 8-bit grey image."""
-        grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    def _degrade(self, view: _View) -> np.ndarray:
+        """Optics and sensor: blur, then Gaussian pixel noise, as an 8-bit grey image (the view's
+        buffer). The noise is N(0, std^2) from the camera's generator, drawn in place: the same
+        numbers and the same image as ``rng.normal(0, std, shape)`` added in float32."""
+        grey = view.grey()
         p = self.params
         if p.blur_sigma_px > 0.0:
-            grey = cv2.GaussianBlur(grey, (0, 0), p.blur_sigma_px)
+            cv2.GaussianBlur(grey, (0, 0), p.blur_sigma_px, dst=view.blur_buf)
+            grey = view.blur_buf
         if p.image_noise_std > 0.0:
-            noisy = grey.astype(np.float32) + self._rng.normal(0.0, p.image_noise_std, grey.shape).astype(
-                np.float32
-            )
-            grey = np.clip(noisy, 0.0, 255.0).astype(np.uint8)
+            z, noisy = view.noise64, view.noise32
+            self._rng.standard_normal(out=z)
+            z *= p.image_noise_std  # normal(0, std) draws 0 + std * standard_normal
+            np.copyto(noisy, z, casting="same_kind")
+            noisy += grey
+            np.clip(noisy, 0.0, 255.0, out=noisy)
+            grey = view.grey_buf
+            np.copyto(grey, noisy, casting="unsafe")  # truncation, as astype(uint8)
         return grey
 
-    def _detect(self, grey: np.ndarray) -> np.ndarray | None:
+    def _detect(self, grey: np.ndarray, detector: cv2.aruco.ArucoDetector) -> np.ndarray | None:
         """The marker's four corners (4, 2) in the image it was found in, or None."""
-        corners, ids, _ = self._detector.detectMarkers(grey)
+        corners, ids, _ = detector.detectMarkers(grey)
         if ids is None:
             return None
         for c, i in zip(corners, ids.ravel(), strict=True):
@@ -213,12 +418,12 @@ class OverheadCamera:
         corners = None
         window = self._window()
         if window is not None:
-            corners = self._detect(self._degrade(self._render(self._roi, window)))
+            corners = self._detect(self._degrade(self._frame(self._roi, window)), self._roi_detector)
             if corners is not None:
                 corners = corners + np.array(window[:2], dtype=float)
         if corners is None:
             self.full_frames += 1
-            corners = self._detect(self._degrade(self._render(self._full, None)))
+            corners = self._detect(self._degrade(self._frame(self._full, None)), self._full_detector)
         self.frames += 1
         if corners is None:
             self.misses += 1
@@ -274,7 +479,7 @@ class OverheadCamera:
         return out
 
     def close(self) -> None:
-        """Free the renderers' GL contexts."""
+        """Free the views' GL and render contexts."""
         self._full.close()
         if self._roi is not None:
             self._roi.close()

@@ -193,27 +193,41 @@ class ScanningSonar:
         self._scratch = mujoco.MjData(model)
         self._dirs_head = _beam_directions(params)  # (3, nray), head frame at angle 0
         self._nray = self._dirs_head.shape[1]
-        self._vec = np.empty(3 * self._nray)
-        self._geomid = np.empty(self._nray, dtype=np.int32)
-        self._dist = np.empty(self._nray)
         self._ping_time = params.ping_time_s
         self._n = params.pings_per_scan
         self._step_rad = math.radians(params.step_deg)
         self._start_rad = -math.radians(params.sector_deg) / 2.0
-        self._nbins = math.ceil(params.range_m / params.bin_m) + 1
+        # The bundle in the site frame at each head position (0 .. n; a full turn uses 0 .. n-1):
+        # the head angle's rotation about z, done once instead of at every ping.
+        dh = self._dirs_head
+        self._local = np.empty((self._n + 1, 3, self._nray))
+        for pos in range(self._n + 1):
+            c, s = math.cos(self._angle(pos)), math.sin(self._angle(pos))
+            self._local[pos, 0] = c * dh[0] - s * dh[1]
+            self._local[pos, 1] = s * dh[0] + c * dh[1]
+            self._local[pos, 2] = dh[2]
+        self._world = np.empty((3, self._nray))  # the bundle in the world, one ray per column
+        self._vec = np.empty(3 * self._nray)  # ... and as mj_multiRay takes it, one ray per row
+        self._vec_rows = self._vec.reshape(self._nray, 3)
+        self._geomid = np.empty(self._nray, dtype=np.int32)
+        self._dist = np.empty(self._nray)
         self.pings = 0
         self.scans = 0
         self.returns = 0
 
-    def head_angle(self, k: int) -> float:
-        """Head angle (rad, relative to the bow, + to port) of ping k (0-based)."""
+    def _angle(self, pos: int) -> float:
+        return self._start_rad + pos * self._step_rad
+
+    def _head_position(self, k: int) -> int:
         m = k + 1  # head position index: the head starts at position 0 and steps before pinging
         if self.params.full_circle:
-            ang = self._start_rad + (m % self._n) * self._step_rad  # in [-pi, pi)
-        else:
-            phase = m % (2 * self._n)  # triangle wave: out to the port edge, back to starboard
-            ang = self._start_rad + (phase if phase <= self._n else 2 * self._n - phase) * self._step_rad
-        return ang
+            return m % self._n  # angles in [-pi, pi)
+        phase = m % (2 * self._n)  # triangle wave: out to the port edge, back to starboard
+        return phase if phase <= self._n else 2 * self._n - phase
+
+    def head_angle(self, k: int) -> float:
+        """Head angle (rad, relative to the bow, + to port) of ping k (0-based)."""
+        return self._angle(self._head_position(k))
 
     @property
     def next_ping_time(self) -> float:
@@ -249,17 +263,11 @@ class ScanningSonar:
 
     def _ping(self) -> Ping:
         p, k = self.params, self.pings
-        angle = self.head_angle(k)
+        pos = self._head_position(k)
         d = self._scratch
-        c, s = math.cos(angle), math.sin(angle)
-        dh = self._dirs_head
-        # Head frame -> site frame (rotate about z by the head angle) -> world (site_xmat).
-        local = np.empty_like(dh)
-        local[0] = c * dh[0] - s * dh[1]
-        local[1] = s * dh[0] + c * dh[1]
-        local[2] = dh[2]
-        rot = d.site_xmat[self._site].reshape(3, 3)
-        self._vec[:] = (rot @ local).T.ravel()
+        # Head frame -> site frame (the head position's rotation, precomputed) -> world (site_xmat).
+        np.matmul(d.site_xmat[self._site].reshape(3, 3), self._local[pos], out=self._world)
+        self._vec_rows[:] = self._world.T
         mujoco.mj_multiRay(
             self.model,
             d,
@@ -275,11 +283,18 @@ class ScanningSonar:
             p.range_m,
         )
         # Noise for every ray, hit or not, so that the random stream does not depend on the scene.
-        z = self._rng.standard_normal((2, self._nray))
-        r = self._dist * (1.0 + p.range_noise_frac * z[0]) + p.range_noise_std_m * z[1]
-        hit = (self._dist >= 0.0) & (r >= 0.0) & (r <= p.range_m)
-        counts = np.bincount((r[hit] / p.bin_m).astype(np.int64), minlength=self._nbins)
-        bins = np.flatnonzero(counts)
+        z_frac, z_add = self._rng.standard_normal((2, self._nray)).tolist()
+        # Range bins that echoed, counted over the few rays that hit (a Python loop over one beam's
+        # rays costs less than a dozen numpy calls; the same float arithmetic, element by element).
+        frac, std, rmax, bin_m = p.range_noise_frac, p.range_noise_std_m, p.range_m, p.bin_m
+        counts: dict[int, int] = {}
+        for dist, zf, za in zip(self._dist.tolist(), z_frac, z_add, strict=True):
+            if dist >= 0.0:
+                r = dist * (1.0 + frac * zf) + std * za
+                if 0.0 <= r <= rmax:
+                    b = int(r / bin_m)
+                    counts[b] = counts.get(b, 0) + 1
+        bins = sorted(counts)
         self.pings += 1
         end = self.pings % self._n == 0
         if end:
@@ -287,9 +302,9 @@ class ScanningSonar:
         self.returns += len(bins)
         return Ping(
             t=self.pings * self._ping_time,
-            angle_rad=angle,
-            ranges_m=(bins + 0.5) * p.bin_m,
-            strength=counts[bins],
+            angle_rad=self._angle(pos),
+            ranges_m=(np.array(bins, dtype=np.intp) + 0.5) * bin_m,
+            strength=np.array([counts[b] for b in bins], dtype=np.intp),
             end_of_scan=end,
         )
 

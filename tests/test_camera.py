@@ -6,8 +6,10 @@ full frame it claims to be a window of; the marker's geoms against OpenCV's own 
 
 from __future__ import annotations
 
+import copy
 import math
 
+import cv2
 import mujoco
 import numpy as np
 import pytest
@@ -15,10 +17,13 @@ from conftest import ROOT
 
 from sensors.camera import (
     MARKER_CELLS,
+    MARKER_DICTIONARY,
     MARKER_SIZE_M,
     CameraParams,
     OverheadCamera,
+    camera_tessellation,
     marker_pattern,
+    overhead_scene,
 )
 from twin.scenario import load_scenario
 from twin.sim import Twin
@@ -107,16 +112,160 @@ def test_roi_frame_is_a_window_of_the_full_frame() -> None:
     cam = OverheadCamera(tw.model, tw.data, CameraParams(image_noise_std=0.0), np.random.default_rng(0))
     try:
         full = cam.render_full()
-        window = (517, 611, 160, 160)
-        roi = mujoco.Renderer(tw.model, 160, 160)
-        part = cam._render(roi, window)
-        roi.close()
+        side = cam._roi_side
+        window = (517, 611, side, side)
+        part = cam.render(window)
+        with pytest.raises(ValueError, match="tracking window"):
+            cam.render((517, 611, side + 1, side + 1))
     finally:
         cam.close()
     c0, r0, w, h = window
     diff = np.abs(part.astype(int) - full[r0 : r0 + h, c0 : c0 + w].astype(int))
     assert diff.max() <= 3 and diff.mean() < 0.01
     assert full.std() > 5.0  # a real image, not a blank
+
+
+def _plain_frame(tw: Twin, params: CameraParams, rng: np.random.Generator) -> np.ndarray:
+    """The full frame the plain way: mujoco.Renderer at the model's tessellation, a new array at
+    every step, the noise from rng.normal (the camera's reference)."""
+    renderer = mujoco.Renderer(tw.model, params.height, params.width)
+    try:
+        overhead_scene(renderer, tw.model, tw.data, mujoco.MjData(tw.model))
+        rgb = renderer.render()
+    finally:
+        renderer.close()
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    if params.blur_sigma_px > 0.0:
+        grey = cv2.GaussianBlur(grey, (0, 0), params.blur_sigma_px)
+    noise = rng.normal(0.0, params.image_noise_std, grey.shape).astype(np.float32)
+    return np.clip(grey.astype(np.float32) + noise, 0.0, 255.0).astype(np.uint8)
+
+
+@pytest.mark.parametrize("blur", [0.0, 1.0])
+def test_preallocated_frame_path_gives_the_plain_frame(blur: float) -> None:
+    """With the model's own tessellation the camera's frame (its own render context, buffers
+    reused, noise drawn in place) is the plain path's frame to the bit, noise included; the
+    tracking window's frame equals its window of the same full frame's arithmetic."""
+    tw = _twin("paper_curve_1obs")
+    _place(tw, 2.0, 1.0, 0.7)
+    params = CameraParams(outline_tol_px=0.0, image_noise_std=3.0, blur_sigma_px=blur)
+    cam = OverheadCamera(tw.model, tw.data, params, np.random.default_rng(5))
+    try:
+        assert cam.tessellation == (tw.model.vis.quality.numslices, tw.model.vis.quality.numstacks)
+        for _ in range(2):  # the second frame reuses the buffers
+            got = cam._degrade(cam._frame(cam._full, None)).copy()
+        side = cam._roi_side
+        window = (517, 611, side, side)
+        rgb = cam.render(window)
+        state = copy.deepcopy(cam._rng)
+        roi = cam._degrade(cam._frame(cam._roi, window))
+    finally:
+        cam.close()
+    ref_rng = np.random.default_rng(5)
+    _plain_frame(tw, params, ref_rng)  # the first frame's noise
+    np.testing.assert_array_equal(got, _plain_frame(tw, params, ref_rng))
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    if blur > 0.0:
+        grey = cv2.GaussianBlur(grey, (0, 0), blur)
+    noise = state.normal(0.0, params.image_noise_std, grey.shape).astype(np.float32)
+    np.testing.assert_array_equal(roi, np.clip(grey.astype(np.float32) + noise, 0.0, 255.0).astype(np.uint8))
+
+
+def test_camera_tessellation_changes_no_marker_pixel_and_no_pose() -> None:
+    """The camera's coarser round geoms move their outlines by at most a pixel; the marker
+    (boxes) is drawn exactly as at the model's tessellation, so the poses are the same."""
+    tw = _twin("paper_curve_1obs")
+    q = tw.model.vis.quality
+    fine = OverheadCamera(tw.model, tw.data, CameraParams(outline_tol_px=0.0), np.random.default_rng(2))
+    lean = OverheadCamera(tw.model, tw.data, CameraParams(), np.random.default_rng(2))
+    rng = np.random.default_rng(8)
+    try:
+        assert fine.tessellation == (q.numslices, q.numstacks)
+        assert lean.tessellation < fine.tessellation  # the 14 x 13 m pool: (14, 8) of (28, 16)
+        for _ in range(8):
+            x, y, psi = rng.uniform(0.0, 7.0), rng.uniform(0.0, 9.0), rng.uniform(-math.pi, math.pi)
+            _place(tw, x, y, psi)
+            for _ in range(2):  # a full frame, then a tracking window
+                a, b = fine.measure_now(), lean.measure_now()
+                assert a is not None and b is not None
+                np.testing.assert_array_equal(a, b)
+            # The marker plate's pixels: its 0.48 m square's projection less 2 cm (1.4 px) and a
+            # pixel at the edges.
+            c, s = math.cos(psi), math.sin(psi)
+            plate = [(x + c * u - s * v, y + s * u + c * v) for u, v in ((0.22, 0.22), (-0.22, 0.22))]
+            plate += [(2 * x - px, 2 * y - py) for px, py in plate]
+            px = np.round([_project(fine, p) for p in plate]).astype(np.int32)
+            mask = np.zeros((fine.params.height, fine.params.width), np.uint8)
+            cv2.fillConvexPoly(mask, px, 1)
+            mask = cv2.erode(mask, np.ones((3, 3), np.uint8)).astype(bool)
+            img_a, img_b = fine.render_full(), lean.render_full()
+            assert mask.sum() > 800  # about 30 px square
+            np.testing.assert_array_equal(img_a[mask], img_b[mask])
+            assert np.any(img_a[~mask] != img_b[~mask])  # the hull and the rest did change
+    finally:
+        fine.close()
+        lean.close()
+
+
+def _project(cam: OverheadCamera, xy: tuple[float, float]) -> tuple[float, float]:
+    """A point of the marker plane in the camera's pixel coordinates (OpenCV's)."""
+    p = np.array([xy[0], xy[1], cam.plane_z]) - cam._cam_pos
+    d = cam._r_world_cv.T @ p
+    return tuple(cam.principal_px + cam.focal_px * d[:2] / d[2])
+
+
+def test_tessellation_follows_the_camera_scale() -> None:
+    """A camera closer to the water (the 8 x 4 m pool) sees the hull larger: finer facets. No
+    tolerance keeps the model's tessellation; a coarse one gives the floor of 8 x 4."""
+    far = _twin("paper_curve_1obs")
+    cam = OverheadCamera(far.model, far.data, CameraParams(), np.random.default_rng(0))
+    high = cam.tessellation
+    cam.close()
+    tw = _twin("pool_line", {"obstacles.0.position_m": "[-1.5, -1.5]"})
+    q = tw.model.vis.quality
+    cam = OverheadCamera(tw.model, tw.data, CameraParams(), np.random.default_rng(0))
+    try:
+        near = cam.tessellation
+        now = mujoco.MjData(tw.model)
+        mujoco.mj_forward(tw.model, now)
+        args = (tw.model, now, cam._cam_id, cam.focal_px)
+        assert camera_tessellation(*args, 0.0) == (q.numslices, q.numstacks)
+        assert camera_tessellation(*args, 100.0) == (8, 4)
+        assert camera_tessellation(*args, 0.5) >= near >= camera_tessellation(*args, 2.0)
+    finally:
+        cam.close()
+    assert near > high  # (20, 10) against (14, 8) where the camera is higher
+
+
+def test_detector_limits_keep_opencvs_corners() -> None:
+    """The detectors drop candidate contours too short or too long to be the marker: the same
+    corners as OpenCV's default parameters, on noisy and blurred frames, in the tracking window
+    and in the full frame."""
+    tw = _twin("paper_curve_1obs")
+    params = CameraParams(image_noise_std=8.0, blur_sigma_px=1.0)
+    cam = OverheadCamera(tw.model, tw.data, params, np.random.default_rng(4))
+    plain = cv2.aruco.DetectorParameters()
+    plain.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_CONTOUR
+    ref = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY), plain)
+    rng = np.random.default_rng(9)
+    found = 0
+    try:
+        for k in range(12):
+            x, y, psi = rng.uniform(0.0, 7.0), rng.uniform(0.0, 9.0), rng.uniform(-math.pi, math.pi)
+            _place(tw, x, y, psi)
+            cam._last_px = None
+            cam.measure_now()  # a full frame places the window
+            view, det = (cam._full, cam._full_detector) if k < 3 else (cam._roi, cam._roi_detector)
+            window = None if view is cam._full else cam._window()
+            grey = cam._degrade(cam._frame(view, window))
+            a, b = cam._detect(grey, det), cam._detect(grey, ref)
+            assert (a is None) == (b is None)
+            if a is not None:
+                np.testing.assert_array_equal(a, b)
+                found += 1
+    finally:
+        cam.close()
+    assert found >= 10
 
 
 def test_tracking_uses_the_roi_and_recovers_from_a_jump() -> None:

@@ -36,6 +36,10 @@ def make_twin(obstacles=(), state=(*CENTRE, 0.0)) -> Twin:
     """The paper pool with static spheres of radius RADIUS at ``obstacles`` (x, y), no disturbance."""
     raw = copy.deepcopy(RAW)
     raw["disturbance"]["enabled"] = False
+    # The tests move obstacles by their mocap poses (move_obstacle): the Python reference path
+    # keeps them there; the native obstacle plugin owns the positions in its state and writes
+    # them back at every mj_forward.
+    raw["physics"]["fluid"] = "python"
     raw["vehicle"]["initial_state"] = [*state, 0.0, 0.0, 0.0]
     raw["obstacles"] = [
         {
@@ -407,3 +411,44 @@ def test_noise_is_drawn_for_every_ray() -> None:
         states.append((returns.returns > 0, rng.random()))
     assert states[0][0] and not states[1][0]
     assert states[0][1] == states[1][1]
+
+
+# ------------------------------------------------------------------ 7. the per-ping path
+def _direct_ping(sonar: ScanningSonar, k: int, dist: np.ndarray, rng: np.random.Generator):
+    """Ping k's beam (world, (nray, 3)) and echoes (ranges, strengths) computed directly: the
+    head angle's rotation applied at the ping, every range bin counted (the reference)."""
+    p = sonar.params
+    angle = sonar.head_angle(k)
+    c, s = math.cos(angle), math.sin(angle)
+    dh = sonar_mod._beam_directions(p)
+    local = np.stack([c * dh[0] - s * dh[1], s * dh[0] + c * dh[1], dh[2]])
+    beam = (sonar._scratch.site_xmat[sonar._site].reshape(3, 3) @ local).T
+    z = rng.standard_normal((2, dh.shape[1]))
+    r = dist * (1.0 + p.range_noise_frac * z[0]) + p.range_noise_std_m * z[1]
+    hit = (dist >= 0.0) & (r >= 0.0) & (r <= p.range_m)
+    counts = np.bincount((r[hit] / p.bin_m).astype(np.int64), minlength=math.ceil(p.range_m / p.bin_m) + 1)
+    bins = np.flatnonzero(counts)
+    return beam, (bins + 0.5) * p.bin_m, counts[bins]
+
+
+@pytest.mark.parametrize(("sector_deg", "step_deg"), [(360.0, 3.6), (90.0, 1.8)], ids=["circle", "sector"])
+def test_precomputed_bundles_and_binning_match_the_direct_computation(sector_deg, step_deg) -> None:
+    """The head's bundles are rotated once per head position and the echoes counted over the
+    rays that hit: the same rays and the same pings, to the bit, as rotating and binning every
+    ray at every ping, over a scan and a half with echoes from walls and an obstacle."""
+    tw = make_twin(obstacles=[(CENTRE[0] + 2.0, CENTRE[1] + 0.5)], state=(CENTRE[0] + 4.0, CENTRE[1], 0.4))
+    sonar = ScanningSonar(
+        tw.model, tw.data, SonarParams(sector_deg=sector_deg, step_deg=step_deg), np.random.default_rng(4)
+    )
+    n = sonar.params.pings_per_scan
+    echoes = 0
+    for k in range(n + n // 2):
+        before = copy.deepcopy(sonar._rng)
+        (ping,) = sonar.step(sonar.next_ping_time)
+        beam, ranges, strength = _direct_ping(sonar, k, sonar._dist, before)
+        np.testing.assert_array_equal(sonar._vec.reshape(-1, 3), beam)
+        np.testing.assert_array_equal(ping.ranges_m, ranges)
+        np.testing.assert_array_equal(ping.strength, strength)
+        assert ping.strength.dtype == strength.dtype and ping.angle_rad == sonar.head_angle(k)
+        echoes += len(ranges)
+    assert echoes > 50  # walls and the obstacle were in the beam
