@@ -34,10 +34,15 @@ lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
+# The performance figures of the README, each side by side with its reference in one process:
+# NMPC solvers, physics paths, closed-loop real-time factors, Table 2's wall time, Nc = 1/5/25.
 bench: $(VENV)/.installed
+	$(BIN)/python bench/bench_nmpc.py
 	$(BIN)/python bench/bench_physics.py
 	$(BIN)/python bench/bench_physics.py --integrator rk4
 	$(BIN)/python bench/bench_sensors.py
+	$(BIN)/python bench/bench_realistic.py
+	$(BIN)/python bench/bench_loop.py
 	$(BIN)/python bench/bench_recording.py
 
 clean:

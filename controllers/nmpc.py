@@ -8,10 +8,30 @@
 
 Move blocking: ``moves`` (Nc) free inputs, each held over an equal block of the
 ``horizon`` (Np) stages; Nc = 1 is the paper's setting. F is one RK4 step of the
-3-DOF model over Ts with the disturbance estimate held over the horizon. Input
-bounds come from the fin limits: each fin's thrust |f_u/2 -+ f_r/(2a)| <= k f_max.
-The solver is IPOPT (the paper's, ``solver="ipopt"``), warm-started from the
-previous solution. A failed solve returns the previous solution shifted, flagged.
+3-DOF model over Ts with the disturbance estimate held over the horizon (single
+shooting: the inputs are the only decision variables). Input bounds come from the
+fin limits: each fin's thrust |f_u/2 -+ f_r/(2a)| <= k f_max.
+
+The problem's structure depends on (Np, Nc, obstacle slots) only: the weights (Qx, Qu,
+k; q_c and q_cp per slot), the lever arm a, Ts and the model (m11 m22 m33 d11 d22 d33)
+are parameters of the CasADi problem next to the state, reference and obstacles, and the
+fin limits enter through the bounds. ``build_problem`` is that structure; ``ParamLayout``
+says where each value goes in the flat parameter vector.
+
+Solvers (``NmpcConfig.solver``, the scenario's ``controller.solver``), all warm-started
+from the previous solution (primal and dual):
+
+- ``"ipopt"``: the paper's interior-point solver, the reference.
+- ``"sqp"``: CasADi's sqpmethod with the active-set QP solver qrqp, exact Hessian of the
+  Lagrangian, in-process (no compiler). The same solution as IPOPT (to ~1e-8 in u),
+  several times faster.
+- ``"sqp_codegen"``: the same problem and method generated as C code, compiled once and
+  cached on disk (controllers/nmpc_codegen.py: where, how it is keyed, locking), and
+  called through ctypes with one flat input and one flat output buffer. Needs a C
+  compiler the first time a structure is used (``CC`` or ``cc`` / ``gcc`` / ``clang``).
+
+A failed solve returns the previous solution shifted, flagged (``success`` False). The
+solve time is the whole ``Nmpc.solve`` call: packing the parameters, the solver, unpacking.
 """
 
 from __future__ import annotations
@@ -24,6 +44,42 @@ import numpy as np
 
 from controllers.allocation import FinMap
 from controllers.model import ModelParams, rk4_step, state_derivative_casadi
+
+SOLVERS = ("ipopt", "sqp", "sqp_codegen", "fatrop")
+
+# Part of the compiled library's key, next to a hash of the builders' source
+# (problem_source_hash): bump it for a change the source hash cannot see.
+PROBLEM_VERSION = 1
+
+# sqpmethod's stopping test (both SQP backends): inf-norms of the primal infeasibility and of
+# the Lagrangian's gradient with respect to the scaled moves (cost units per full range of a
+# move). 1e-5 leaves u within ~1e-8 of the converged point: closer than IPOPT's tol = 1e-6
+# gets (the SQP and IPOPT inputs agree to ~1e-7 N on the recorded closed loops; 1e-6 costs
+# 7 % more iterations for no gain, 1e-3 leaves 2e-6 N).
+SQP_TOL_PR = 1e-8
+SQP_TOL_DU = 1e-5
+# sqpmethod stops when its step gets this small before the tolerances are met. That happens
+# at a vertex of the fin limits (both fins saturated): the QP's step is 0, the line search
+# cannot see a decrease in rounding noise and damps the multipliers' update, so the gradient
+# test fails at the solution. Such a stop is accepted when the point passes a KKT check of
+# its own (``kkt_multipliers``): feasible, stationary with the active constraints'
+# least-squares multipliers, of the right signs.
+SQP_MIN_STEP = 1e-10
+SQP_LS_TRIALS = 10
+SQP_LS_BETA = 0.7
+SMALL_STEP = "Search_Direction_Becomes_Too_Small"
+SMALL_STEP_KKT = "Solved_Small_Step_KKT"  # the status of such an accepted stop
+# qrqp starts every QP with an empty active set: every multiplier in the warm start counts as
+# inactive (min_lam). sqpmethod hands the QP its current multipliers as the initial guess;
+# after a damped step (line search) a constraint flagged active there is no longer at its
+# bound, and qrqp then cycled between adding and dropping it until max_iter (a wasted SQP
+# iteration, 30 of them in one recorded solve). The QP has 2 Nc variables: a cold start costs
+# a few QP iterations at most. The NLP itself is still warm-started, primal and dual.
+QP_MIN_LAM = 1e300
+QP_MAX_ITER = 200
+# fatrop's tol, IPOPT's: the two interior points' inputs then differ by up to 8e-7 (relative,
+# on random problems; 3e-7 at Nc = 25). At 1e-8 fatrop failed to get there in 1 of 6 problems.
+FATROP_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -38,7 +94,7 @@ class NmpcConfig:
     q_c: float = 300.0  # collision weight at the obstacle's current estimate, per stage
     q_cp: float = 300.0  # collision weight at its a-priori predicted position, per stage
     k: float = 10.0  # logistic sharpness (1/m)
-    solver: str = "ipopt"
+    solver: str = "ipopt"  # one of SOLVERS
     max_iter: int = 100
     max_obstacles: int = 3  # obstacle slots compiled into the problem
 
@@ -57,85 +113,680 @@ class NmpcResult:
     cost: float
 
 
+class ParamLayout:
+    """Where each value sits in the problem's flat parameter vector (column-major blocks).
+
+    Per solve: ``x0`` (6), ``d`` (3), ``u_prev`` (2), ``xref`` (Np x 6, row k = stage k + 1),
+    ``o_now`` (m x 2), ``o_pre`` (m x Np x 2), ``r_th`` (m), ``w_c`` (m, q_c per slot, 0 =
+    unused), ``w_cp`` (m, q_cp per slot, 0 = no prior). Per problem: ``qx`` (6), ``qu`` (2),
+    ``k``, ``lever_arm`` (a), ``ts``, ``model`` (m11 m22 m33 d11 d22 d33). Each block, as a
+    row-major (C-order) array of the shape given, is a contiguous slice of the vector.
+    """
+
+    def __init__(self, horizon: int, max_obstacles: int) -> None:
+        n, m = horizon, max_obstacles
+        shapes: list[tuple[str, tuple[int, ...]]] = [
+            ("x0", (6,)),
+            ("d", (3,)),
+            ("u_prev", (2,)),
+            ("xref", (n, 6)),
+            ("o_now", (m, 2)),
+            ("o_pre", (m, n, 2)),
+            ("r_th", (m,)),
+            ("w_c", (m,)),
+            ("w_cp", (m,)),
+            ("qx", (6,)),
+            ("qu", (2,)),
+            ("k", (1,)),
+            ("lever_arm", (1,)),
+            ("t_max", (1,)),
+            ("ts", (1,)),
+            ("model", (6,)),
+        ]
+        self.shapes = dict(shapes)
+        self.slices: dict[str, slice] = {}
+        i = 0
+        for name, shape in shapes:
+            size = int(np.prod(shape))
+            self.slices[name] = slice(i, i + size)
+            i += size
+        self.size = i
+
+    def views(self, p: np.ndarray) -> dict[str, np.ndarray]:
+        """Writable views of each block of the flat vector ``p``, in the blocks' shapes."""
+        return {k: p[s].reshape(self.shapes[k]) for k, s in self.slices.items()}
+
+
+@dataclass(frozen=True)
+class Problem:
+    """The NLP: decision variables ``w`` (2 Nc), parameters ``p`` (``layout``), cost ``f``,
+    linear constraints ``g`` (2 Nc fin thrusts) and the predicted states ``x_pred``
+    (6 x Np + 1), as SX or MX expressions; ``jac_fg`` and ``hess_lag``: sqpmethod's derivative
+    functions where the problem brings its own (else None: CasADi's)."""
+
+    w: ca.SX | ca.MX
+    p: ca.SX | ca.MX
+    f: ca.SX | ca.MX
+    g: ca.SX | ca.MX
+    x_pred: ca.SX | ca.MX
+    layout: ParamLayout
+    jac_fg: ca.Function | None = None
+    hess_lag: ca.Function | None = None
+
+
+def block_index(horizon: int, moves: int) -> list[int]:
+    """The free move applied at each stage (move blocking: equal blocks)."""
+    return [min(k * moves // horizon, moves - 1) for k in range(horizon)]
+
+
+def _stage(x, u, d, model, h, xref_k, o_now, o_pre_k, r_th, w_c, w_cp, qx, kk) -> tuple:
+    """One stage: the next state (RK4 over h) and its cost terms, in the order they are summed.
+    ``o_now`` and ``o_pre_k`` are (2, m): the obstacles now and their predictions at this stage."""
+    x = rk4_step(lambda s: state_derivative_casadi(s, u, d, model), x, h)
+    e = x - xref_k
+    terms = [ca.bilin(ca.diag(qx), e, e)]
+    for i in range(o_now.shape[1]):
+        dn = ca.sqrt((x[0] - o_now[0, i]) ** 2 + (x[1] - o_now[1, i]) ** 2 + 1e-9)
+        dp = ca.sqrt((x[0] - o_pre_k[0, i]) ** 2 + (x[1] - o_pre_k[1, i]) ** 2 + 1e-9)
+        # 1 / (1 + exp(z)) written as (1 - tanh(z / 2)) / 2: the same logistic, without
+        # inf / inf in its gradient far from an obstacle.
+        terms.append(w_c[i] * 0.5 * (1 - ca.tanh(0.5 * kk * (dn - r_th[i]))))
+        terms.append(w_cp[i] * 0.5 * (1 - ca.tanh(0.5 * kk * (dp - r_th[i]))))
+    return x, terms
+
+
+# The stage function's shared input c, in order (ParamLayout block names and sizes, m slots).
+def _shared_blocks(m: int) -> dict[str, int]:
+    return {"d": 3, "model": 6, "ts": 1, "o_now": 2 * m, "r_th": m, "w_c": m, "w_cp": m, "qx": 6, "k": 1}
+
+
+def stage_function(m: int) -> ca.Function:
+    """``_stage`` as an SX Function (x[6], u[2], c, s) -> (x_next[6], cost): c the values
+    shared by all stages (``_shared_blocks``), s the stage's own (its reference [6], then the
+    obstacles' predictions at it [2 m])."""
+    x, u = ca.SX.sym("x", 6), ca.SX.sym("u", 2)
+    sizes = _shared_blocks(m)
+    c = ca.SX.sym("c", sum(sizes.values()))
+    s = ca.SX.sym("s", 6 + 2 * m)
+    v, i = {}, 0
+    for name, size in sizes.items():
+        v[name] = c[i : i + size]
+        i += size
+    model = ModelParams(*(v["model"][j] for j in range(6)))
+    xn, terms = _stage(
+        x,
+        u,
+        v["d"],
+        model,
+        v["ts"][0],
+        s[:6],
+        ca.reshape(v["o_now"], 2, m),
+        ca.reshape(s[6:], 2, m),
+        v["r_th"],
+        v["w_c"],
+        v["w_cp"],
+        v["qx"],
+        v["k"][0],
+    )
+    cost = terms[0]
+    for t in terms[1:]:
+        cost += t
+    return ca.Function("nmpc_stage", [x, u, c, s], [xn, cost])
+
+
+def stage_sensitivities(stage: ca.Function) -> tuple[ca.Function, ca.Function]:
+    """Forward first- and second-order sensitivities of one stage for two decision variables
+    (Nc = 1): with the state's derivatives S = dx/dv (6 x 2) and T = d2x/dv2 (6 x 3: the
+    (0,0), (0,1), (1,1) entries) and u = u(v) linear (du/dv = diag(su)), G1 gives
+    [x_next; cost] and its derivatives (7 x 2), G2 also the second derivatives (7 x 3).
+    Exact (the chain rule, forward over forward), and small: one stage's code instead of the
+    horizon unrolled, so the chain over the horizon compiles in seconds and stays in cache."""
+    nc_, ns_ = stage.size1_in(2), stage.size1_in(3)
+    x, S, T = ca.SX.sym("x", 6), ca.SX.sym("S", 6, 2), ca.SX.sym("T", 6, 3)
+    u, su = ca.SX.sym("u", 2), ca.SX.sym("su", 2)
+    c, s = ca.SX.sym("c", nc_), ca.SX.sym("s", ns_)
+    z = ca.vertcat(x, u)
+    xn, cost = stage(x, u, c, s)
+    F = ca.vertcat(xn, cost)
+    A = ca.vertcat(S, ca.diag(su))  # dz/dv
+    D = ca.jtimes(F, z, ca.horzcat(A, ca.vertcat(T, ca.SX.zeros(2, 3))))  # F_z [A, T]
+    H = ca.jtimes(ca.vec(D[:, 0:2]), z, A)  # d/dv (F_z A) with A held: [A0' F_zz A; A1' F_zz A]
+    T2 = ca.horzcat(H[0:7, 0] + D[:, 2], H[0:7, 1] + D[:, 3], H[7:14, 1] + D[:, 4])
+    G2 = ca.Function("nmpc_stage_d2", [x, S, T, u, su, c, s], ca.cse([F, D[:, 0:2], T2]))
+    G1 = ca.Function("nmpc_stage_d1", [x, S, u, su, c, s], ca.cse([F, ca.jtimes(F, z, A)]))
+    return G1, G2
+
+
+def build_problem(horizon: int, moves: int, max_obstacles: int) -> Problem:
+    """IPOPT's NLP for these sizes (the formulation it has always solved, term by term, as SX
+    expressions); every number that is not a size is a parameter."""
+    n, m, nc = horizon, max_obstacles, moves
+    lay = ParamLayout(n, m)
+    P = ca.SX.sym("p", lay.size)
+
+    def blk(name: str):
+        return P[lay.slices[name]]
+
+    U = ca.SX.sym("U", 2, nc)
+    block = block_index(n, nc)
+    d, mp = blk("d"), blk("model")
+    model = ModelParams(*(mp[i] for i in range(6)))  # symbolic m11 m22 m33 d11 d22 d33
+    xref = ca.reshape(blk("xref"), 6, n)  # column k: stage k + 1
+    o_now = ca.reshape(blk("o_now"), 2, m)  # column i: obstacle i
+    o_pre = ca.reshape(blk("o_pre"), 2, m * n)  # column i n + k: obstacle i at stage k + 1
+    cost = 0
+    x = blk("x0")
+    xs = [x]
+    for k in range(n):
+        o_pre_k = ca.horzcat(*(o_pre[:, i * n + k] for i in range(m))) if m else ca.SX(2, 0)
+        x, terms = _stage(
+            x,
+            U[:, block[k]],
+            d,
+            model,
+            blk("ts")[0],
+            xref[:, k],
+            o_now,
+            o_pre_k,
+            blk("r_th"),
+            blk("w_c"),
+            blk("w_cp"),
+            blk("qx"),
+            blk("k")[0],
+        )
+        xs.append(x)
+        for t in terms:
+            cost += t
+    qu, a = blk("qu"), blk("lever_arm")[0]
+    prev = blk("u_prev")
+    for j in range(nc):
+        du = U[:, j] - prev
+        cost += ca.bilin(ca.diag(qu), du, du)
+        prev = U[:, j]
+    g = ca.vertcat(
+        *[ca.vertcat(U[0, j] / 2 - U[1, j] / (2 * a), U[0, j] / 2 + U[1, j] / (2 * a)) for j in range(nc)]
+    )
+    return Problem(ca.vec(U), P, cost, g, ca.horzcat(*xs), lay)
+
+
+def build_sqp_problem(horizon: int, moves: int, max_obstacles: int, own_derivatives: bool = True) -> Problem:
+    """The SQP solvers' NLP: IPOPT's problem, scaled, as an MX chain of one SX stage Function.
+
+    Scaled: the decision variables are the moves as fractions of their range, u = diag(2 T,
+    2 a T) v, and the constraints the fin thrusts over T, bounded by +-1 (the input bounds
+    follow from them and are left out). The QP is then well conditioned and has no degenerate
+    vertex (a box corner is where both fins saturate) where qrqp's active set cycles. The
+    chain compiles in seconds (the horizon unrolled as SX: minutes) with far less code per
+    evaluation. For Nc = 1 the problem brings its own jac_fg and hess_lag (forward
+    sensitivities stage by stage, ``stage_sensitivities``): the exact derivatives at the cost
+    of an SX graph unrolled over the horizon; CasADi's own over the MX chain are 2-4x slower.
+    """
+    n, m, nc = horizon, max_obstacles, moves
+    lay = ParamLayout(n, m)
+    P = ca.MX.sym("p", lay.size)
+
+    def blk(name: str):
+        return P[lay.slices[name]]
+
+    V = ca.MX.sym("V", 2, nc)
+    scale = ca.vertcat(2 * blk("t_max"), 2 * blk("lever_arm") * blk("t_max"))  # du/dv
+    U = ca.repmat(scale, 1, nc) * V
+    block = block_index(n, nc)
+    stage = stage_function(m)
+    c = ca.vertcat(*(blk(k) for k in _shared_blocks(m)))
+    o_pre0, xref0 = lay.slices["o_pre"].start, lay.slices["xref"].start
+    s_k = []
+    for k in range(n):  # the stage's own parameters: reference, then predicted obstacles
+        idx = list(range(xref0 + 6 * k, xref0 + 6 * k + 6))
+        for i in range(m):
+            idx += [o_pre0 + 2 * (i * n + k), o_pre0 + 2 * (i * n + k) + 1]
+        s_k.append(P[idx])
+    x = blk("x0")
+    xs, cost = [x], 0
+    for k in range(n):
+        x, lk = stage(x, U[:, block[k]], c, s_k[k])
+        xs.append(x)
+        cost += lk
+    qu = blk("qu")
+    prev = blk("u_prev")
+    inc = 0  # the input increments' cost: quadratic in v
+    for j in range(nc):
+        du = U[:, j] - prev
+        inc += ca.bilin(ca.diag(qu), du, du)
+        prev = U[:, j]
+    cost += inc
+    w = ca.vec(V)
+    g = ca.vertcat(*[ca.vertcat(V[0, j] - V[1, j], V[0, j] + V[1, j]) for j in range(nc)])
+    jac_fg = hess_lag = None
+    if nc == 1 and own_derivatives:
+        G1, G2 = stage_sensitivities(stage)
+        x1 = x2 = blk("x0")
+        S1, S2, T2 = ca.MX(6, 2), ca.MX(6, 2), ca.MX(6, 3)
+        f1, g1, h2 = 0, 0, 0
+        for k in range(n):
+            F1, D1 = G1(x1, S1, U, scale, c, s_k[k])
+            x1, S1 = F1[:6], D1[:6, :]
+            f1, g1 = f1 + F1[6], g1 + D1[6, :].T
+            F2, D2, H2 = G2(x2, S2, T2, U, scale, c, s_k[k])
+            x2, S2, T2 = F2[:6], D2[:6, :], H2[:6, :]
+            h2 = h2 + H2[6, :].T
+        hess = ca.vertcat(ca.horzcat(h2[0], h2[1]), ca.horzcat(h2[1], h2[2])) + ca.hessian(inc, w)[0]
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", g.numel())
+        hess_lag = ca.Function(
+            "nmpc_hess_lag", [w, P, lam_f, lam_g], [lam_f * hess], ["x", "p", "lam_f", "lam_g"], ["hess"]
+        )
+        jac_fg = ca.Function(
+            "nmpc_jac_fg",
+            [w, P],
+            [f1 + inc, g1 + ca.gradient(inc, w), g, ca.jacobian(g, w)],
+            ["x", "p"],
+            ["f", "grad_f", "g", "jac_g"],
+        )
+    return Problem(w, P, cost, g, ca.horzcat(*xs), lay, jac_fg, hess_lag)
+
+
+def kkt_multipliers(grad: np.ndarray, v: np.ndarray) -> np.ndarray | None:
+    """The scaled problem's (``build_sqp_problem``) constraint multipliers at v if v is a KKT
+    point with gradient ``grad`` there, else None: feasible (|g| <= 1), stationary
+    (grad + J_A' lam_A = 0 to 10 SQP_TOL_DU for the active constraints A, least squares) and
+    lam_A of the right sign (CasADi's: > 0 at an upper bound). The moves are free (lam_x = 0)."""
+    V = v.reshape(-1, 2)
+    g = np.column_stack([V[:, 0] - V[:, 1], V[:, 0] + V[:, 1]]).ravel()
+    if np.abs(g).max() > 1.0 + 1e-7:
+        return None
+    J = np.kron(np.eye(len(V)), np.array([[1.0, -1.0], [1.0, 1.0]]))
+    active = np.abs(g) >= 1.0 - 1e-6
+    lam = np.zeros(len(g))
+    if active.any():
+        lam[active] = np.linalg.lstsq(J[active].T, -grad, rcond=None)[0]
+    if np.abs(grad + J.T @ lam).max() > 10 * SQP_TOL_DU:
+        return None
+    if np.any(lam[active] * np.sign(g[active]) < -10 * SQP_TOL_DU):
+        return None
+    return lam
+
+
+def problem_source_hash() -> str:
+    """A hash of the source of everything that shapes the SQP problem (this module's builders
+    and options, the model), for the compiled library's key; "" where the source is not
+    available (then PROBLEM_VERSION alone keys it)."""
+    import hashlib
+    import inspect
+
+    from controllers import model
+
+    parts = (
+        ParamLayout,
+        block_index,
+        _stage,
+        _shared_blocks,
+        stage_function,
+        stage_sensitivities,
+        build_sqp_problem,
+        sqp_options,
+        model._rhs,
+        model.rk4_step,
+        model.state_derivative_casadi,
+    )
+    try:
+        text = "\n".join(inspect.getsource(p) for p in parts)
+    except (OSError, TypeError):
+        return ""
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def sqp_options(cfg: NmpcConfig, prob: Problem | None = None) -> dict:
+    """sqpmethod + qrqp options shared by "sqp" and "sqp_codegen" (silent, exact Hessian), with
+    the problem's own derivative functions if it has them."""
+    own = {}
+    if prob is not None and prob.jac_fg is not None:
+        own = {"jac_fg": prob.jac_fg, "hess_lag": prob.hess_lag}
+    return own | {
+        "qpsol": "qrqp",
+        "qpsol_options": {
+            "print_iter": False,
+            "print_header": False,
+            "print_info": False,
+            "error_on_fail": False,
+            "min_lam": QP_MIN_LAM,
+            "max_iter": QP_MAX_ITER,
+        },
+        "hessian_approximation": "exact",
+        # Where the Lagrangian's Hessian is indefinite (near an obstacle) its negative
+        # eigenvalues are flipped: a descent direction, and at a minimum (positive definite)
+        # the exact Newton step. eigen-clip and regularize stalled or went elsewhere than
+        # IPOPT on the recorded closed loops.
+        "convexify_strategy": "eigen-reflect",
+        # the symmetric QR of a dense Hessian of 2 Nc needs many more than the default 50 sweeps
+        "max_iter_eig": 200 * 2 * cfg.moves,
+        "max_iter": cfg.max_iter,
+        "tol_pr": SQP_TOL_PR,
+        "tol_du": SQP_TOL_DU,
+        "min_step_size": SQP_MIN_STEP,
+        # A real backtracking line search: sqpmethod accepts the last trial step even when it
+        # failed (default 3 trials of factor 0.8, so t >= 0.51): far from a solution the SQP then
+        # bounced between two points until max_iter (1 in 120 cold random problems); 10 trials
+        # of 0.7 (t down to 0.03) fixed every one and saves iterations. 0.5 went astray once
+        # on the recorded closed loops.
+        "max_iter_ls": SQP_LS_TRIALS,
+        "beta": SQP_LS_BETA,
+        "print_time": False,
+        "print_header": False,
+        "print_iteration": False,
+        "print_status": False,
+        "calc_lam_p": False,
+        "error_on_fail": False,
+    }
+
+
+def ipopt_options(cfg: NmpcConfig) -> dict:
+    return {
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "print_time": False,
+        "ipopt.max_iter": cfg.max_iter,
+        "ipopt.tol": 1e-6,
+        "ipopt.warm_start_init_point": "yes",
+        "ipopt.mu_init": 1e-3,
+    }
+
+
+# A backend's solve(p, z0) -> (z, cost, x_pred, ok, status, iterations). z = [w | lam_x | lam_g]
+# (2 Nc each): the solution in N and N m and the multipliers in the backend's own units, the
+# warm start of the next solve; x_pred (Np + 1, 6).
+_Solution = tuple[np.ndarray, float, np.ndarray, bool, str, int]
+
+
+class _IpoptBackend:
+    """The paper's IPOPT on the unscaled problem, bounds on the inputs and the fin thrusts."""
+
+    def __init__(self, cfg: NmpcConfig, fins: FinMap) -> None:
+        prob = build_problem(cfg.horizon, cfg.moves, cfg.max_obstacles)
+        self.layout = prob.layout
+        nlp = {"x": prob.w, "p": prob.p, "f": prob.f, "g": prob.g}
+        self._solver = ca.nlpsol("nmpc", "ipopt", nlp, ipopt_options(cfg))
+        self._predict = ca.Function("predict", [prob.w, prob.p], [prob.x_pred])
+        a, t_max, nc = fins.lever_arm_m, fins.max_thrust_n, cfg.moves
+        self._lbx = np.tile([-2 * t_max, -2 * a * t_max], nc)
+        self._ubx = np.tile([2 * t_max, 2 * a * t_max], nc)
+        self._lbg = np.full(2 * nc, -t_max)
+        self._ubg = np.full(2 * nc, t_max)
+        self._n = 2 * nc
+
+    def predict(self, w: np.ndarray, p: np.ndarray) -> np.ndarray:
+        return np.asarray(self._predict(w, p)).T
+
+    def solve(self, p: np.ndarray, z0: np.ndarray) -> _Solution:
+        n = self._n
+        sol = self._solver(
+            x0=z0[:n],
+            p=p,
+            lbx=self._lbx,
+            ubx=self._ubx,
+            lbg=self._lbg,
+            ubg=self._ubg,
+            lam_x0=z0[n : 2 * n],
+            lam_g0=z0[2 * n :],
+        )
+        stats = self._solver.stats()
+        w = np.asarray(sol["x"]).ravel()
+        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
+        return (
+            np.concatenate([w, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()]),
+            float(sol["f"]),
+            self.predict(w, p) if ok else np.empty(0),
+            ok,
+            str(stats.get("return_status", "unknown")),
+            int(stats.get("iter_count", 0)),
+        )
+
+
+class _SqpBackend:
+    """sqpmethod + qrqp in-process on ``build_sqp_problem`` (scaled: the multipliers stay in
+    its units, the moves are converted here)."""
+
+    def __init__(self, cfg: NmpcConfig, fins: FinMap) -> None:
+        prob = build_sqp_problem(cfg.horizon, cfg.moves, cfg.max_obstacles, own_derivatives=False)
+        self.layout = prob.layout
+        nlp = {"x": prob.w, "p": prob.p, "f": prob.f, "g": prob.g}
+        # Expanded to SX with CasADi's derivatives: in CasADi's virtual machine that is 2x faster
+        # than the MX chain with the compiled solver's own derivative functions.
+        self._solver = ca.nlpsol("nmpc_sqp", "sqpmethod", nlp, sqp_options(cfg) | {"expand": True})
+        self._predict = ca.Function("predict", [prob.w, prob.p], [prob.x_pred]).expand()
+        self._grad = ca.Function("grad", [prob.w, prob.p], [ca.gradient(prob.f, prob.w)]).expand()
+        nc = cfg.moves
+        self.scale = np.tile([2 * fins.max_thrust_n, 2 * fins.lever_arm_m * fins.max_thrust_n], nc)
+        self._bounds = [np.full(2 * nc, -np.inf), np.full(2 * nc, np.inf), -np.ones(2 * nc), np.ones(2 * nc)]
+        self._n = 2 * nc
+
+    def predict(self, w: np.ndarray, p: np.ndarray) -> np.ndarray:
+        return np.asarray(self._predict(w / self.scale, p)).T
+
+    def solve(self, p: np.ndarray, z0: np.ndarray) -> _Solution:
+        n = self._n
+        lbx, ubx, lbg, ubg = self._bounds
+        # positional: (x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0) -> (x, f, g, lam_x, lam_g, lam_p)
+        out = self._solver.call([z0[:n] / self.scale, p, lbx, ubx, lbg, ubg, z0[n : 2 * n], z0[2 * n :]])
+        stats = self._solver.stats()
+        v = np.asarray(out[0]).ravel()
+        lam_x, lam_g = np.asarray(out[3]).ravel(), np.asarray(out[4]).ravel()
+        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(v)))
+        status = str(stats.get("return_status", "unknown"))
+        if status == SMALL_STEP and np.all(np.isfinite(v)):
+            lam = kkt_multipliers(np.asarray(self._grad(v, p)).ravel(), v)
+            if lam is not None:
+                ok, status, lam_x, lam_g = True, SMALL_STEP_KKT, np.zeros(n), lam
+        return (
+            np.concatenate([v * self.scale, lam_x, lam_g]),
+            float(out[1]),
+            np.asarray(self._predict(v, p)).T if ok else np.empty(0),
+            ok,
+            status,
+            int(stats.get("iter_count", 0)),
+        )
+
+
+class _FatropBackend:
+    """Fatrop (CasADi's nlpsol "fatrop": an interior-point method on the OCP's stage structure,
+    a Riccati recursion instead of a dense factorisation) on the multiple-shooting form of the
+    same problem: per stage the augmented state X_k = [x_k; u_{k-1}] (8) and the input U_k,
+    gap-closing constraints X_{k+1} = [F(x_k, U_k); U_k], the initial state, the fin thrusts
+    and, inside a move-blocking block, U_k = u_{k-1}. The cost is the single-shooting one term
+    by term (the same stage function; the increments at the blocks' first stages). Warm-started
+    with the previous trajectory (primal)."""
+
+    def __init__(self, cfg: NmpcConfig, fins: FinMap) -> None:
+        n, nc, m = cfg.horizon, cfg.moves, cfg.max_obstacles
+        lay = ParamLayout(n, m)
+        self.layout = lay
+        P = ca.MX.sym("p", lay.size)
+
+        def blk(name: str):
+            return P[lay.slices[name]]
+
+        stage = stage_function(m)
+        c = ca.vertcat(*(blk(k) for k in _shared_blocks(m)))
+        o_pre0, xref0 = lay.slices["o_pre"].start, lay.slices["xref"].start
+        block = block_index(n, nc)
+        self._starts = [block.index(j) for j in range(nc)]
+        a, qu = blk("lever_arm")[0], blk("qu")
+        X = [ca.MX.sym(f"X{k}", 8) for k in range(n + 1)]
+        U = [ca.MX.sym(f"U{k}", 2) for k in range(n)]
+        # the prediction from the moves alone (single shooting), for a failed solve's shifted moves
+        moves = ca.MX.sym("moves", 2, nc)
+        x, xs = blk("x0"), [blk("x0")]
+        for k in range(n):
+            idx = list(range(xref0 + 6 * k, xref0 + 6 * k + 6))
+            for i in range(m):
+                idx += [o_pre0 + 2 * (i * n + k), o_pre0 + 2 * (i * n + k) + 1]
+            x, _ = stage(x, moves[:, block[k]], c, P[idx])
+            xs.append(x)
+        self._predict = ca.Function("predict", [ca.vec(moves), P], [ca.horzcat(*xs)]).expand()
+        w, g, cost = [], [], 0
+        t_max = fins.max_thrust_n
+        lbg: list[float] = []
+        ubg: list[float] = []
+        for k in range(n):  # per stage: gap closing first, then the stage's own constraints
+            w += [X[k], U[k]]
+            idx = list(range(xref0 + 6 * k, xref0 + 6 * k + 6))
+            for i in range(m):
+                idx += [o_pre0 + 2 * (i * n + k), o_pre0 + 2 * (i * n + k) + 1]
+            xn, lk = stage(X[k][:6], U[k], c, P[idx])
+            cost += lk
+            g.append(X[k + 1] - ca.vertcat(xn, U[k]))
+            lbg += [0.0] * 8
+            ubg += [0.0] * 8
+            if k == 0:
+                g.append(X[0] - ca.vertcat(blk("x0"), blk("u_prev")))
+                lbg += [0.0] * 8
+                ubg += [0.0] * 8
+            g.append(ca.vertcat(U[k][0] / 2 - U[k][1] / (2 * a), U[k][0] / 2 + U[k][1] / (2 * a)))
+            lbg += [-t_max] * 2
+            ubg += [t_max] * 2
+            du = U[k] - X[k][6:8]
+            if k in self._starts:
+                cost += ca.bilin(ca.diag(qu), du, du)
+            else:
+                g.append(du)
+                lbg += [0.0] * 2
+                ubg += [0.0] * 2
+        w.append(X[n])
+        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        nlp = {"x": ca.vertcat(*w), "p": P, "f": cost, "g": ca.vertcat(*g)}
+        opts = {
+            "structure_detection": "auto",
+            "equality": [lo == hi for lo, hi in zip(lbg, ubg, strict=True)],
+            "expand": True,
+            "print_time": False,
+            "fatrop": {"print_level": 0, "tol": FATROP_TOL, "mu_init": 1e-3, "max_iter": cfg.max_iter},
+        }
+        self._solver = ca.nlpsol("nmpc_fatrop", "fatrop", nlp, opts)
+        self._n, self._nc = n, nc
+        self._nw = int(nlp["x"].numel())
+        # where U_k and X_k sit in the decision vector
+        self._u_idx = np.array([[10 * k + 8, 10 * k + 9] for k in range(n)])
+        self._x_idx = np.array([list(range(10 * k, 10 * k + 6)) for k in range(n + 1)])
+        self._block = np.array(block)
+
+    def predict(self, w: np.ndarray, p: np.ndarray) -> np.ndarray:
+        return np.asarray(self._predict(w, p)).T
+
+    def solve(self, p: np.ndarray, z0: np.ndarray) -> _Solution:
+        # The initial guess: the warm-start moves and the states they give from this x0 (single
+        # shooting), the same primal start as the single-shooting solvers'. (The previous
+        # trajectory as it is started from another x0: from zeros, 1 in 18 random problems went
+        # to another local minimum.)
+        nc, n = self._nc, self._n
+        w0 = np.empty(self._nw)
+        w0[self._x_idx] = self.predict(z0[: 2 * nc], p)
+        u = z0[: 2 * nc].reshape(nc, 2)[self._block]
+        w0[self._u_idx] = u
+        w0[self._x_idx[:, 0] + 6] = np.concatenate([p[self.layout.slices["u_prev"]][:1], u[:, 0]])
+        w0[self._x_idx[:, 0] + 7] = np.concatenate([p[self.layout.slices["u_prev"]][1:], u[:, 1]])
+        sol = self._solver(x0=w0, p=p, lbg=self._lbg, ubg=self._ubg)
+        stats = self._solver.stats()
+        w = np.asarray(sol["x"]).ravel()
+        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
+        moves = w[self._u_idx[self._starts]].ravel()
+        del n
+        return (
+            np.concatenate([moves, np.zeros(4 * nc)]),
+            float(sol["f"]),
+            w[self._x_idx] if ok else np.empty(0),
+            ok,
+            str(stats.get("return_status", "unknown")),
+            int(stats.get("iter_count", 0)),
+        )
+
+
 class Nmpc:
     """The NMPC problem, built once and solved every control cycle."""
 
     def __init__(self, cfg: NmpcConfig, model: ModelParams, fins: FinMap) -> None:
-        if cfg.solver != "ipopt":
-            raise ValueError(f"controller.solver = {cfg.solver!r}: allowed: 'ipopt'")
+        if cfg.solver not in SOLVERS:
+            allowed = ", ".join(repr(s) for s in SOLVERS)
+            raise ValueError(f"controller.solver = {cfg.solver!r}: allowed: {allowed}")
         if not 1 <= cfg.moves <= cfg.horizon:
             raise ValueError(f"controller.nc = {cfg.moves}: must be between 1 and the horizon {cfg.horizon}")
         self.cfg, self.model, self.fins = cfg, model, fins
-        n, m, nc = cfg.horizon, cfg.max_obstacles, cfg.moves
-        self._block = [min(k * nc // n, nc - 1) for k in range(n)]
+        nc = cfg.moves
+        if cfg.solver == "sqp_codegen":
+            from controllers.nmpc_codegen import CompiledSqp
 
-        U = ca.SX.sym("U", 2, nc)
-        x0 = ca.SX.sym("x0", 6)
-        d = ca.SX.sym("d", 3)
-        u_prev = ca.SX.sym("u_prev", 2)
-        xref = ca.SX.sym("xref", 6, n)
-        o_now = ca.SX.sym("o_now", 2, m)
-        o_pre = ca.SX.sym("o_pre", 2, m * n)
-        r_th = ca.SX.sym("r_th", m)
-        w_c = ca.SX.sym("w_c", m)  # q_c per obstacle slot (0 = slot unused)
-        w_cp = ca.SX.sym("w_cp", m)  # q_cp per slot (0 = no prior)
-        params = [x0, d, u_prev, ca.vec(xref), ca.vec(o_now), ca.vec(o_pre), r_th, w_c, w_cp]
-        self._sizes = [int(p.numel()) for p in params]
-        P = ca.vertcat(*params)
-
-        Qx = ca.diag(ca.DM(cfg.qx))
-        Qu = ca.diag(ca.DM(cfg.qu))
-        h = cfg.ts_s
-        cost = 0
-        xs = [x0]
-        x = x0
-        for k in range(n):
-            u = U[:, self._block[k]]
-            x = rk4_step(lambda s, u=u: state_derivative_casadi(s, u, d, model), x, h)
-            xs.append(x)
-            e = x - xref[:, k]
-            cost += ca.bilin(Qx, e, e)
-            for i in range(m):
-                dn = ca.sqrt((x[0] - o_now[0, i]) ** 2 + (x[1] - o_now[1, i]) ** 2 + 1e-9)
-                j = i * n + k
-                dp = ca.sqrt((x[0] - o_pre[0, j]) ** 2 + (x[1] - o_pre[1, j]) ** 2 + 1e-9)
-                # 1 / (1 + exp(z)) written as (1 - tanh(z / 2)) / 2: the same logistic, without
-                # inf / inf in its gradient far from an obstacle.
-                cost += w_c[i] * 0.5 * (1 - ca.tanh(0.5 * cfg.k * (dn - r_th[i])))
-                cost += w_cp[i] * 0.5 * (1 - ca.tanh(0.5 * cfg.k * (dp - r_th[i])))
-        prev = u_prev
-        for j in range(nc):
-            du = U[:, j] - prev
-            cost += ca.bilin(Qu, du, du)
-            prev = U[:, j]
-        a, t_max = fins.lever_arm_m, fins.max_thrust_n
-        g = ca.vertcat(
-            *[ca.vertcat(U[0, j] / 2 - U[1, j] / (2 * a), U[0, j] / 2 + U[1, j] / (2 * a)) for j in range(nc)]
-        )
-        self._lbg = np.full(2 * nc, -t_max)
-        self._ubg = np.full(2 * nc, t_max)
-        self._lbx = np.tile([-2 * t_max, -2 * a * t_max], nc)
-        self._ubx = np.tile([2 * t_max, 2 * a * t_max], nc)
-        opts = {
-            "ipopt.print_level": 0,
-            "ipopt.sb": "yes",
-            "print_time": False,
-            "ipopt.max_iter": cfg.max_iter,
-            "ipopt.tol": 1e-6,
-            "ipopt.warm_start_init_point": "yes",
-            "ipopt.mu_init": 1e-3,
-        }
-        self._solver = ca.nlpsol("nmpc", "ipopt", {"x": ca.vec(U), "p": P, "f": cost, "g": g}, opts)
-        self._predict = ca.Function("predict", [ca.vec(U), P], [ca.horzcat(*xs)])
-        self._w = np.zeros(2 * nc)
-        self._lam_x = np.zeros(2 * nc)
-        self._lam_g = np.zeros(2 * nc)
+            self._backend: _IpoptBackend | _SqpBackend | CompiledSqp = CompiledSqp(cfg, fins)
+            self._p = self._backend.param_buffer()  # packed in place: the library's input
+        else:
+            backends = {"ipopt": _IpoptBackend, "sqp": _SqpBackend, "fatrop": _FatropBackend}
+            self._backend = backends[cfg.solver](cfg, fins)
+            self._p = np.zeros(self._backend.layout.size)
+        self.layout = self._backend.layout
+        self.library = getattr(self._backend, "library_path", None)  # sqp_codegen's compiled library
+        # The parameter vector, preallocated: the problem's constants are set once here, the
+        # per-solve blocks are written in place by pack().
+        v = self.layout.views(self._p)
+        v["qx"][:] = cfg.qx
+        v["qu"][:] = cfg.qu
+        v["k"][:] = cfg.k
+        v["lever_arm"][:] = fins.lever_arm_m
+        v["t_max"][:] = fins.max_thrust_n
+        v["ts"][:] = cfg.ts_s
+        v["model"][:] = (model.m11, model.m22, model.m33, model.d11, model.d22, model.d33)
+        # Per solve, x0 ... r_th are one contiguous block, written by one np.concatenate; the
+        # unused obstacle slots get fillers (far away, r_th 1, weight 0).
+        sl = self.layout.slices
+        self._dynamic = self._p[: sl["r_th"].stop]
+        self._w_c, self._w_cp = v["w_c"], v["w_cp"]
+        self._slots: tuple[int, bool] | None = None  # (obstacles, use_prior) the weights are for
+        self._fill: tuple[np.ndarray, np.ndarray, np.ndarray] = ()  # type: ignore[assignment]
+        self._z = np.zeros(6 * nc)  # the warm start [moves | lam_x | lam_g]
 
     def reset(self, u0: tuple[float, float] = (0.0, 0.0)) -> None:
         """Forget the warm start."""
-        self._w = np.tile(np.asarray(u0, dtype=float), self.cfg.moves)
-        self._lam_x[:] = 0.0
-        self._lam_g[:] = 0.0
+        nc = self.cfg.moves
+        self._z = np.concatenate([np.tile(np.asarray(u0, dtype=float), nc), np.zeros(4 * nc)])
+
+    def pack(
+        self,
+        x0: np.ndarray,
+        d_hat: np.ndarray,
+        u_prev: np.ndarray,
+        xref: np.ndarray,
+        obstacles_now: np.ndarray,
+        obstacles_pred: np.ndarray,
+        r_th: np.ndarray,
+        use_prior: bool,
+    ) -> np.ndarray:
+        """Write one cycle's values into the parameter vector (in place) and return it."""
+        m = len(obstacles_now)
+        if self._slots != (m, use_prior):  # the slots' weights and the unused slots' fillers
+            cfg = self.cfg
+            free = cfg.max_obstacles - m
+            if free < 0:
+                raise ValueError(
+                    f"{m} obstacles tracked but the NMPC has {cfg.max_obstacles} slots "
+                    "(controller.max_obstacles)"
+                )
+            self._fill = (np.full(2 * free, 1e3), np.full(2 * free * cfg.horizon, 1e3), np.ones(free))
+            self._w_c[:] = [cfg.q_c] * m + [0.0] * free
+            self._w_cp[:] = [cfg.q_cp if use_prior else 0.0] * m + [0.0] * free
+            self._slots = (m, use_prior)
+        fill_now, fill_pre, fill_r = self._fill
+        np.concatenate(
+            (
+                x0,
+                d_hat,
+                u_prev,
+                np.ravel(xref),
+                np.ravel(obstacles_now),
+                fill_now,
+                np.ravel(obstacles_pred),
+                fill_pre,
+                r_th,
+                fill_r,
+            ),
+            out=self._dynamic,
+        )
+        return self._p
 
     def solve(
         self,
@@ -160,79 +811,29 @@ class Nmpc:
             r_th: (m,) robust safety radii (m).
             use_prior: weigh the predicted positions (q_cp) or not.
         """
-        cfg = self.cfg
-        n, mmax = cfg.horizon, cfg.max_obstacles
-        m = len(obstacles_now)
-        if m > mmax:
-            raise ValueError(
-                f"{m} obstacles tracked but the NMPC has {mmax} slots (controller.max_obstacles)"
-            )
-        o_now = np.full((2, mmax), 1e3)  # unused slots far away, weight 0
-        o_pre = np.full((2, mmax * n), 1e3)
-        rth = np.ones(mmax)
-        w_c = np.zeros(mmax)
-        w_cp = np.zeros(mmax)
-        for i in range(m):
-            o_now[:, i] = obstacles_now[i]
-            o_pre[:, i * n : (i + 1) * n] = np.asarray(obstacles_pred[i]).T
-            rth[i] = r_th[i]
-            w_c[i] = cfg.q_c
-            w_cp[i] = cfg.q_cp if use_prior else 0.0
-        p = np.concatenate(
-            [
-                np.asarray(x0, float),
-                np.asarray(d_hat, float),
-                np.asarray(u_prev, float),
-                np.asarray(xref, float).T.ravel(order="F"),
-                o_now.ravel(order="F"),
-                o_pre.ravel(order="F"),
-                rth,
-                w_c,
-                w_cp,
-            ]
-        )
         t0 = time.perf_counter()
-        status, ok, iters, cost = "exception", False, 0, float("nan")
+        p = self.pack(x0, d_hat, u_prev, xref, obstacles_now, obstacles_pred, r_th, use_prior)
         try:
-            sol = self._solver(
-                x0=self._w,
-                p=p,
-                lbx=self._lbx,
-                ubx=self._ubx,
-                lbg=self._lbg,
-                ubg=self._ubg,
-                lam_x0=self._lam_x,
-                lam_g0=self._lam_g,
-            )
-            stats = self._solver.stats()
-            status = str(stats.get("return_status", "unknown"))
-            ok = bool(stats.get("success", False))
-            iters = int(stats.get("iter_count", 0))
-            w = np.asarray(sol["x"]).ravel()
-            ok = ok and bool(np.all(np.isfinite(w)))
-            cost = float(sol["f"])
+            z, cost, x_pred, ok, status, iters = self._backend.solve(p, self._z)
         except RuntimeError as exc:  # CasADi raises on evaluation errors (nan in the problem)
-            status = f"exception: {exc}".splitlines()[0]
-        elapsed = time.perf_counter() - t0
+            status, ok, iters, cost = f"exception: {exc}".splitlines()[0], False, 0, float("nan")
+        nc = self.cfg.moves
         if ok:
-            self._w = w
-            self._lam_x = np.asarray(sol["lam_x"]).ravel()
-            self._lam_g = np.asarray(sol["lam_g"]).ravel()
+            self._z = z
         else:
             # The previous solution, shifted by one move (held at the end): safe and smooth.
-            prev = self._w.reshape(cfg.moves, 2)
-            self._w = np.vstack([prev[1:], prev[-1:]]).ravel() if cfg.moves > 1 else prev.ravel()
-            self._lam_x[:] = 0.0
-            self._lam_g[:] = 0.0
-        moves = self._w.reshape(cfg.moves, 2)
-        x_pred = np.asarray(self._predict(self._w, p)).T
+            prev = self._z[: 2 * nc].reshape(nc, 2)
+            shifted = np.vstack([prev[1:], prev[-1:]]).ravel() if nc > 1 else prev.ravel()
+            self._z = np.concatenate([shifted, np.zeros(4 * nc)])
+            x_pred = self._backend.predict(self._z[: 2 * nc], p)
+        moves = self._z[: 2 * nc].reshape(nc, 2)
         return NmpcResult(
             u=moves[0].copy(),
             moves=moves.copy(),
             x_pred=x_pred,
-            success=ok,
+            success=bool(ok),
             status=status,
-            solve_time_s=elapsed,
-            iterations=iters,
+            solve_time_s=time.perf_counter() - t0,
+            iterations=int(iters),
             cost=cost,
         )

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
+import pytest
 
 from controllers.allocation import FinMap
 from controllers.guidance import SplinePath, horizon_reference, progress_target
@@ -13,10 +16,22 @@ FINS = FinMap(gain_n_per_hz=0.56975, lever_arm_m=0.12107, max_hz=20.0)
 PARAMS = ModelParams()
 
 
+@pytest.fixture(scope="module", autouse=True)
+def codegen_cache(tmp_path_factory: pytest.TempPathFactory):
+    """The session's compiled NMPC libraries (shared with tests/test_nmpc_solvers.py)."""
+    old = os.environ.get("UBVMS_CACHE_DIR")
+    os.environ["UBVMS_CACHE_DIR"] = str(tmp_path_factory.getbasetemp() / "nmpc-cache")
+    yield
+    if old is None:
+        os.environ.pop("UBVMS_CACHE_DIR", None)
+    else:
+        os.environ["UBVMS_CACHE_DIR"] = old
+
+
 def closed_loop_on_model(
-    obstacle: tuple[float, float] | None, seconds: float = 45.0, lead_m: float = 2.0
+    obstacle: tuple[float, float] | None, seconds: float = 45.0, lead_m: float = 2.0, solver: str = "ipopt"
 ) -> dict:
-    cfg = NmpcConfig(max_obstacles=1)
+    cfg = NmpcConfig(max_obstacles=1, solver=solver)
     mpc = Nmpc(cfg, PARAMS, FINS)
     mpc.reset()
     path = SplinePath([(0.0, 0.0), (10.0, 0.0)], extension_m=5.0)
@@ -90,3 +105,22 @@ def test_fin_limits_bound_the_inputs() -> None:
         assert abs(thrust) <= t_max * (1 + 1e-6)
     left, right = FINS.to_frequencies(f_u, f_r)
     assert max(abs(left), abs(right)) > 19.0  # it uses what it has
+
+
+@pytest.mark.parametrize("solver", ["sqp", "sqp_codegen"])
+def test_the_fast_solvers_fly_ipopts_closed_loop(solver: str) -> None:
+    """The static-obstacle evasion with each fast solver: every solve converges, the same path
+    as with IPOPT to 1e-5 m, the same clearance; the compiled one at least 2x faster (about
+    15x on an idle machine; this holds on a loaded one too)."""
+    if solver == "sqp_codegen":
+        from controllers.nmpc_codegen import find_compiler
+
+        if find_compiler() is None:
+            pytest.skip("no C compiler")
+    ref = closed_loop_on_model((4.0, -0.5), seconds=30.0)
+    run = closed_loop_on_model((4.0, -0.5), seconds=30.0, solver=solver)
+    assert all(run["ok"])
+    assert np.abs(run["x"] - ref["x"]).max() < 1e-5 and np.abs(run["y"] - ref["y"]).max() < 1e-5
+    assert run["d"].min() == pytest.approx(ref["d"].min(), abs=1e-5)
+    if solver == "sqp_codegen":
+        assert np.median(run["times"]) < np.median(ref["times"]) / 2
