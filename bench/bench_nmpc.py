@@ -9,7 +9,8 @@ problem by problem so that they share the machine's state (other jobs, clocks). 
 (``NmpcResult.solve_time_s``: the whole ``Nmpc.solve``, parameter packing included): median,
 p95, p99 and max, IPOPT's time over each one's, and the largest |u - u_ipopt|.
 "sqp_codegen" is compiled into a fresh temporary cache first, so its compile time is
-measured too (``--cache DIR`` reuses one).
+measured too (``--cache DIR`` reuses one; Nc = 25 compiles for minutes). "fatrop" (for
+large Nc) is added for Nc > 1.
 
 Targets (Nc = 1): median <= 0.25 ms, p99 <= 1 ms, >= 8x faster than IPOPT in the same run,
 |u - u_ipopt| <= 1e-6 (relative above 1 N).
@@ -120,12 +121,13 @@ def run(
     scenario: str | Path = ROOT / "scenarios" / "paper_curve_2obs.toml",
     seed: int = 0,
     ncs: tuple[int, ...] = (1,),
-    solvers: tuple[str, ...] = ("ipopt", "sqp", "sqp_codegen"),
+    solvers: tuple[str, ...] | None = None,
     cache: str | None = None,
 ) -> dict[int, dict[str, dict]]:
-    """Record and replay for each Nc; print a table each; return the statistics."""
+    """Record and replay for each Nc; print a table each; return the statistics. Solvers by
+    default: ipopt, sqp, sqp_codegen, and fatrop for Nc > 1."""
     tmp = None
-    if "sqp_codegen" in solvers and cache is None:
+    if cache is None:
         tmp = tempfile.TemporaryDirectory(prefix="bench-nmpc-cache-")
         cache = tmp.name
     if cache is not None:
@@ -133,10 +135,11 @@ def run(
     results = {}
     try:
         for nc in ncs:
+            chosen = list(solvers or ("ipopt", "sqp", "sqp_codegen", *(("fatrop",) if nc > 1 else ())))
             t0 = time.perf_counter()
             calls, config = record(scenario, seed, nc)
             rec_s = time.perf_counter() - t0
-            stats = replay(calls, config, list(solvers))
+            stats = replay(calls, config, chosen)
             results[nc] = stats
             name = Path(scenario).stem
             print(
@@ -147,7 +150,7 @@ def run(
                 )
             )
             if nc == 1 and "sqp_codegen" in stats:
-                st, ip = stats["sqp_codegen"], stats[solvers[0]]
+                st, ip = stats["sqp_codegen"], stats[chosen[0]]
                 ratio = ip["median_ms"] / st["median_ms"]
                 print(
                     f"targets sqp_codegen: median {st['median_ms']:.3f} ms (<= 0.25) "
@@ -165,12 +168,12 @@ def main() -> None:
     parser.add_argument("scenario", nargs="?", default=str(ROOT / "scenarios" / "paper_curve_2obs.toml"))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--nc", type=int, nargs="+", default=[1], help="Nc values (default 1)")
-    parser.add_argument("--solvers", nargs="+", default=["ipopt", "sqp", "sqp_codegen"])
+    parser.add_argument("--solvers", nargs="+", default=None, help="default: all (fatrop for Nc > 1)")
     parser.add_argument("--cache", default=None, help="compiled-library cache (default: a fresh temporary)")
     args = parser.parse_args()
-    if args.solvers[0] != "ipopt":
+    if args.solvers and args.solvers[0] != "ipopt":
         parser.error("the first solver is the reference: ipopt")
-    run(args.scenario, args.seed, tuple(args.nc), tuple(args.solvers), args.cache)
+    run(args.scenario, args.seed, tuple(args.nc), tuple(args.solvers) if args.solvers else None, args.cache)
 
 
 if __name__ == "__main__":

@@ -676,7 +676,9 @@ class _FatropBackend:
         # shooting), the same primal start as the single-shooting solvers'. (The previous
         # trajectory as it is started from another x0: from zeros, 1 in 18 random problems went
         # to another local minimum.)
-        nc, n = self._nc, self._n
+        nc = self._nc
+        if not np.isfinite(p).all():  # fatrop does not stop on a NaN (it ran on for minutes)
+            return z0, float("nan"), np.empty(0), False, "Invalid_Number_Detected", 0
         w0 = np.empty(self._nw)
         w0[self._x_idx] = self.predict(z0[: 2 * nc], p)
         u = z0[: 2 * nc].reshape(nc, 2)[self._block]
@@ -688,7 +690,6 @@ class _FatropBackend:
         w = np.asarray(sol["x"]).ravel()
         ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
         moves = w[self._u_idx[self._starts]].ravel()
-        del n
         return (
             np.concatenate([moves, np.zeros(4 * nc)]),
             float(sol["f"]),
