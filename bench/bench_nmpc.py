@@ -9,8 +9,7 @@ problem by problem so that they share the machine's state (other jobs, clocks). 
 (``NmpcResult.solve_time_s``: the whole ``Nmpc.solve``, parameter packing included): median,
 p95, p99 and max, IPOPT's time over each one's, and the largest |u - u_ipopt|.
 "sqp_codegen" is compiled into a fresh temporary cache first, so its compile time is
-measured too (``--cache DIR`` reuses one; Nc = 25 compiles for minutes). "fatrop" (for
-large Nc) is added for Nc > 1.
+measured too (``--cache DIR`` reuses one; Nc = 25 compiles for minutes).
 
 Targets (Nc = 1): median <= 0.25 ms, p99 <= 1 ms, >= 8x faster than IPOPT in the same run,
 |u - u_ipopt| <= 1e-6 (relative above 1 N).
@@ -124,8 +123,8 @@ def run(
     solvers: tuple[str, ...] | None = None,
     cache: str | None = None,
 ) -> dict[int, dict[str, dict]]:
-    """Record and replay for each Nc; print a table each; return the statistics. Solvers by
-    default: ipopt, sqp, sqp_codegen, and fatrop for Nc > 1."""
+    """Record and replay for each Nc; print a table each; return the statistics (solvers by
+    default: ipopt, sqp, sqp_codegen)."""
     tmp = None
     if cache is None:
         tmp = tempfile.TemporaryDirectory(prefix="bench-nmpc-cache-")
@@ -135,7 +134,7 @@ def run(
     results = {}
     try:
         for nc in ncs:
-            chosen = list(solvers or ("ipopt", "sqp", "sqp_codegen", *(("fatrop",) if nc > 1 else ())))
+            chosen = list(solvers or ("ipopt", "sqp", "sqp_codegen"))
             t0 = time.perf_counter()
             calls, config = record(scenario, seed, nc)
             rec_s = time.perf_counter() - t0
@@ -168,7 +167,7 @@ def main() -> None:
     parser.add_argument("scenario", nargs="?", default=str(ROOT / "scenarios" / "paper_curve_2obs.toml"))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--nc", type=int, nargs="+", default=[1], help="Nc values (default 1)")
-    parser.add_argument("--solvers", nargs="+", default=None, help="default: all (fatrop for Nc > 1)")
+    parser.add_argument("--solvers", nargs="+", default=None, help="default: ipopt sqp sqp_codegen")
     parser.add_argument("--cache", default=None, help="compiled-library cache (default: a fresh temporary)")
     args = parser.parse_args()
     if args.solvers and args.solvers[0] != "ipopt":

@@ -13,22 +13,35 @@ shooting: the inputs are the only decision variables). Input bounds come from th
 fin limits: each fin's thrust |f_u/2 -+ f_r/(2a)| <= k f_max.
 
 The problem's structure depends on (Np, Nc, obstacle slots) only: the weights (Qx, Qu,
-k; q_c and q_cp per slot), the lever arm a, Ts and the model (m11 m22 m33 d11 d22 d33)
-are parameters of the CasADi problem next to the state, reference and obstacles, and the
-fin limits enter through the bounds. ``build_problem`` is that structure; ``ParamLayout``
-says where each value goes in the flat parameter vector.
+k; q_c and q_cp per slot), the fin lever arm a and thrust limit T, Ts and the model (m11
+m22 m33 d11 d22 d33) are parameters of the CasADi problem next to the state, reference and
+obstacles. ``ParamLayout`` says where each value goes in the flat parameter vector;
+``Nmpc.pack`` writes one cycle's values into a preallocated one (for "sqp_codegen": the
+compiled function's own input buffer).
 
-Solvers (``NmpcConfig.solver``, the scenario's ``controller.solver``), all warm-started
-from the previous solution (primal and dual):
+Solvers (``NmpcConfig.solver``, the scenario's ``controller.solver``), all warm-started from
+the previous solution, primal and dual, all giving the same input (the tests hold them to
+1e-6 of IPOPT's, relative above 1 N; on the recorded closed loops they agree to ~1e-7):
 
-- ``"ipopt"``: the paper's interior-point solver, the reference.
+- ``"ipopt"``: the paper's interior-point solver on ``build_problem`` (SX, single
+  shooting, input bounds and fin-thrust constraints), the reference: the same solution as
+  before the parameters were introduced, to rounding (tests/test_nmpc_solvers.py).
 - ``"sqp"``: CasADi's sqpmethod with the active-set QP solver qrqp, exact Hessian of the
-  Lagrangian, in-process (no compiler). The same solution as IPOPT (to ~1e-8 in u),
-  several times faster.
-- ``"sqp_codegen"``: the same problem and method generated as C code, compiled once and
-  cached on disk (controllers/nmpc_codegen.py: where, how it is keyed, locking), and
-  called through ctypes with one flat input and one flat output buffer. Needs a C
-  compiler the first time a structure is used (``CC`` or ``cc`` / ``gcc`` / ``clang``).
+  Lagrangian, in-process (no compiler), on ``build_sqp_problem``: the same problem scaled
+  (moves as fractions of their range, fin thrusts over T; see there why). About 2-2.5x
+  faster than IPOPT.
+- ``"sqp_codegen"``: the same problem and sqpmethod options generated as C code, compiled
+  once per structure and cached on disk (controllers/nmpc_codegen.py: where, how it is
+  keyed, locking), called through ctypes on one flat input and one flat output buffer. For
+  Nc = 1 the problem brings its own exact derivatives (``stage_sensitivities``): a stage
+  function chain that compiles in seconds. About 15-20x faster than IPOPT at Nc = 1 (0.43
+  against 8.3 ms median on a loaded 2-core machine, bench/bench_nmpc.py), 8x at Nc = 5, no
+  faster at Nc = 25 (a dense 50 x 50 QP cold-started every iteration). Needs a C compiler
+  the first time a structure is used.
+
+sqpmethod's own safeguards are tuned (sqp_options, the SQP_* and QP_* constants: each with
+the failure it fixed): the Hessian's negative eigenvalues reflected, the QP cold-started, a
+real backtracking line search, and a stop on a tiny step accepted only after a KKT check.
 
 A failed solve returns the previous solution shifted, flagged (``success`` False). The
 solve time is the whole ``Nmpc.solve`` call: packing the parameters, the solver, unpacking.
@@ -45,7 +58,7 @@ import numpy as np
 from controllers.allocation import FinMap
 from controllers.model import ModelParams, rk4_step, state_derivative_casadi
 
-SOLVERS = ("ipopt", "sqp", "sqp_codegen", "fatrop")
+SOLVERS = ("ipopt", "sqp", "sqp_codegen")
 
 # Part of the compiled library's key, next to a hash of the builders' source
 # (problem_source_hash): bump it for a change the source hash cannot see.
@@ -76,10 +89,7 @@ SMALL_STEP_KKT = "Solved_Small_Step_KKT"  # the status of such an accepted stop
 # iteration, 30 of them in one recorded solve). The QP has 2 Nc variables: a cold start costs
 # a few QP iterations at most. The NLP itself is still warm-started, primal and dual.
 QP_MIN_LAM = 1e300
-QP_MAX_ITER = 200
-# fatrop's tol, IPOPT's: the two interior points' inputs then differ by up to 8e-7 (relative,
-# on random problems; 3e-7 at Nc = 25). At 1e-8 fatrop failed to get there in 1 of 6 problems.
-FATROP_TOL = 1e-6
+QP_MAX_ITER = 1000  # qrqp's default: a cold start at Nc = 25 (50 variables) may need hundreds
 
 
 @dataclass(frozen=True)
@@ -586,120 +596,6 @@ class _SqpBackend:
         )
 
 
-class _FatropBackend:
-    """Fatrop (CasADi's nlpsol "fatrop": an interior-point method on the OCP's stage structure,
-    a Riccati recursion instead of a dense factorisation) on the multiple-shooting form of the
-    same problem: per stage the augmented state X_k = [x_k; u_{k-1}] (8) and the input U_k,
-    gap-closing constraints X_{k+1} = [F(x_k, U_k); U_k], the initial state, the fin thrusts
-    and, inside a move-blocking block, U_k = u_{k-1}. The cost is the single-shooting one term
-    by term (the same stage function; the increments at the blocks' first stages). Warm-started
-    with the previous trajectory (primal)."""
-
-    def __init__(self, cfg: NmpcConfig, fins: FinMap) -> None:
-        n, nc, m = cfg.horizon, cfg.moves, cfg.max_obstacles
-        lay = ParamLayout(n, m)
-        self.layout = lay
-        P = ca.MX.sym("p", lay.size)
-
-        def blk(name: str):
-            return P[lay.slices[name]]
-
-        stage = stage_function(m)
-        c = ca.vertcat(*(blk(k) for k in _shared_blocks(m)))
-        o_pre0, xref0 = lay.slices["o_pre"].start, lay.slices["xref"].start
-        block = block_index(n, nc)
-        self._starts = [block.index(j) for j in range(nc)]
-        a, qu = blk("lever_arm")[0], blk("qu")
-        X = [ca.MX.sym(f"X{k}", 8) for k in range(n + 1)]
-        U = [ca.MX.sym(f"U{k}", 2) for k in range(n)]
-        # the prediction from the moves alone (single shooting), for a failed solve's shifted moves
-        moves = ca.MX.sym("moves", 2, nc)
-        x, xs = blk("x0"), [blk("x0")]
-        for k in range(n):
-            idx = list(range(xref0 + 6 * k, xref0 + 6 * k + 6))
-            for i in range(m):
-                idx += [o_pre0 + 2 * (i * n + k), o_pre0 + 2 * (i * n + k) + 1]
-            x, _ = stage(x, moves[:, block[k]], c, P[idx])
-            xs.append(x)
-        self._predict = ca.Function("predict", [ca.vec(moves), P], [ca.horzcat(*xs)]).expand()
-        w, g, cost = [], [], 0
-        t_max = fins.max_thrust_n
-        lbg: list[float] = []
-        ubg: list[float] = []
-        for k in range(n):  # per stage: gap closing first, then the stage's own constraints
-            w += [X[k], U[k]]
-            idx = list(range(xref0 + 6 * k, xref0 + 6 * k + 6))
-            for i in range(m):
-                idx += [o_pre0 + 2 * (i * n + k), o_pre0 + 2 * (i * n + k) + 1]
-            xn, lk = stage(X[k][:6], U[k], c, P[idx])
-            cost += lk
-            g.append(X[k + 1] - ca.vertcat(xn, U[k]))
-            lbg += [0.0] * 8
-            ubg += [0.0] * 8
-            if k == 0:
-                g.append(X[0] - ca.vertcat(blk("x0"), blk("u_prev")))
-                lbg += [0.0] * 8
-                ubg += [0.0] * 8
-            g.append(ca.vertcat(U[k][0] / 2 - U[k][1] / (2 * a), U[k][0] / 2 + U[k][1] / (2 * a)))
-            lbg += [-t_max] * 2
-            ubg += [t_max] * 2
-            du = U[k] - X[k][6:8]
-            if k in self._starts:
-                cost += ca.bilin(ca.diag(qu), du, du)
-            else:
-                g.append(du)
-                lbg += [0.0] * 2
-                ubg += [0.0] * 2
-        w.append(X[n])
-        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        nlp = {"x": ca.vertcat(*w), "p": P, "f": cost, "g": ca.vertcat(*g)}
-        opts = {
-            "structure_detection": "auto",
-            "equality": [lo == hi for lo, hi in zip(lbg, ubg, strict=True)],
-            "expand": True,
-            "print_time": False,
-            "fatrop": {"print_level": 0, "tol": FATROP_TOL, "mu_init": 1e-3, "max_iter": cfg.max_iter},
-        }
-        self._solver = ca.nlpsol("nmpc_fatrop", "fatrop", nlp, opts)
-        self._n, self._nc = n, nc
-        self._nw = int(nlp["x"].numel())
-        # where U_k and X_k sit in the decision vector
-        self._u_idx = np.array([[10 * k + 8, 10 * k + 9] for k in range(n)])
-        self._x_idx = np.array([list(range(10 * k, 10 * k + 6)) for k in range(n + 1)])
-        self._block = np.array(block)
-
-    def predict(self, w: np.ndarray, p: np.ndarray) -> np.ndarray:
-        return np.asarray(self._predict(w, p)).T
-
-    def solve(self, p: np.ndarray, z0: np.ndarray) -> _Solution:
-        # The initial guess: the warm-start moves and the states they give from this x0 (single
-        # shooting), the same primal start as the single-shooting solvers'. (The previous
-        # trajectory as it is started from another x0: from zeros, 1 in 18 random problems went
-        # to another local minimum.)
-        nc = self._nc
-        if not np.isfinite(p).all():  # fatrop does not stop on a NaN (it ran on for minutes)
-            return z0, float("nan"), np.empty(0), False, "Invalid_Number_Detected", 0
-        w0 = np.empty(self._nw)
-        w0[self._x_idx] = self.predict(z0[: 2 * nc], p)
-        u = z0[: 2 * nc].reshape(nc, 2)[self._block]
-        w0[self._u_idx] = u
-        w0[self._x_idx[:, 0] + 6] = np.concatenate([p[self.layout.slices["u_prev"]][:1], u[:, 0]])
-        w0[self._x_idx[:, 0] + 7] = np.concatenate([p[self.layout.slices["u_prev"]][1:], u[:, 1]])
-        sol = self._solver(x0=w0, p=p, lbg=self._lbg, ubg=self._ubg)
-        stats = self._solver.stats()
-        w = np.asarray(sol["x"]).ravel()
-        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
-        moves = w[self._u_idx[self._starts]].ravel()
-        return (
-            np.concatenate([moves, np.zeros(4 * nc)]),
-            float(sol["f"]),
-            w[self._x_idx] if ok else np.empty(0),
-            ok,
-            str(stats.get("return_status", "unknown")),
-            int(stats.get("iter_count", 0)),
-        )
-
-
 class Nmpc:
     """The NMPC problem, built once and solved every control cycle."""
 
@@ -717,8 +613,7 @@ class Nmpc:
             self._backend: _IpoptBackend | _SqpBackend | CompiledSqp = CompiledSqp(cfg, fins)
             self._p = self._backend.param_buffer()  # packed in place: the library's input
         else:
-            backends = {"ipopt": _IpoptBackend, "sqp": _SqpBackend, "fatrop": _FatropBackend}
-            self._backend = backends[cfg.solver](cfg, fins)
+            self._backend = _IpoptBackend(cfg, fins) if cfg.solver == "ipopt" else _SqpBackend(cfg, fins)
             self._p = np.zeros(self._backend.layout.size)
         self.layout = self._backend.layout
         self.library = getattr(self._backend, "library_path", None)  # sqp_codegen's compiled library

@@ -1,22 +1,31 @@
 """The "sqp_codegen" NMPC solver: sqpmethod + qrqp generated as C, compiled once, cached on disk.
 
-What is compiled: one CasADi Function of one flat input vector
+What is compiled (one shared library per problem structure): a CasADi Function of one flat
+input vector
 
-    [p (the NMPC's parameters, controllers.nmpc.ParamLayout) | w0 | lam_x0 | lam_g0 | lbx | ubx | lbg | ubg]
+    [p (the NMPC's parameters, controllers.nmpc.ParamLayout) | w0 | lam_x0 | lam_g0]
 
 to one flat output vector [w | lam_x | lam_g | f | x_pred (Np + 1 rows of 6)]: the whole
-SQP solve (the same problem and options as ``"sqp"``) and the prediction of its solution. It
-is called through ctypes on preallocated buffers: the NMPC writes its parameters straight
-into the input buffer, nothing is converted per call. sqpmethod's generated code keeps its
-iteration count and exit reason local; the build adds two globals they are copied to at
-each exit of the loop (``_instrument``), so a compiled solve reports them as an in-process
-one does.
+sqpmethod + qrqp solve of ``build_sqp_problem`` (the options of ``"sqp"``) and the
+prediction of its solution, w in N and N m (the scaling to the problem's units is inside);
+next to it the prediction alone and the cost's gradient ([p | w] -> .), for a failed
+solve's shifted moves and the KKT check of a small-step stop. It is called through ctypes
+(PyDLL: the GIL is held) on preallocated buffers: the NMPC packs its parameters straight
+into the input buffer, the warm start goes in and comes out as one block, one copy of the
+output is all the unpacking. sqpmethod's generated code keeps its iteration count and exit
+reason local; the build adds two globals they are copied to at each exit of the loop
+(``_instrument``), so a compiled solve reports them as an in-process one does.
+
+Compile time: Np 25, Nc 1, 2 obstacle slots 6-15 s (gcc 12 -O3, 2 cores shared with other
+jobs; -O1 builds in 4 s and runs 5 % slower); Nc = 5 45 s; Nc = 25 about 4 min (CasADi's own
+derivatives over the MX chain, a dense Hessian of 50).
 
 Cache key: a hash of the problem's structure only, since every number that is not a size is
 a parameter (weights, fin lever arm and limits, Ts, the model): controllers.nmpc's
-PROBLEM_VERSION, Np, Nc, the obstacle slots, the solver and its structural options
-(max_iter, tolerances), the CasADi version, this module's CODEGEN_VERSION and the platform,
-then the compiler (its ``--version``) and flags. Changing a weight or a model parameter
+PROBLEM_VERSION and a hash of its builders' source (problem_source_hash), Np, Nc, the
+obstacle slots, the solver and its options (max_iter, tolerances, line search ...), the
+CasADi version, this module's CODEGEN_VERSION and the platform, then the compiler (its
+``--version``) and flags. Changing a weight or a model parameter
 reuses the library. The file is ``<structure>-<compiler>.so``: with no compiler at hand, a
 library built for the same structure by any compiler is used.
 
@@ -34,9 +43,10 @@ a private temporary directory inside the cache and moves the library into place 
 library, no one ever loads a half-written file.
 
 Compiler: ``$CC`` (may carry flags, e.g. ``CC="gcc -m64"``), else the first of ``cc``,
-``gcc``, ``clang`` on the PATH. Flags: CFLAGS below (-O3; no -ffast-math, no -march=native:
-the compiled solve gives the in-process one's result to rounding). Without a compiler and
-without a cached library, Nmpc(...) raises CodegenError naming controller.solver.
+``gcc``, ``clang`` on the PATH. Flags: CFLAGS below (-O3; no -ffast-math: IEEE results, the
+in-process solver's to rounding; no -march=native: a cache on a shared home may serve
+another CPU; -fno-math-errno measured no faster). Without a compiler and without a cached
+library, Nmpc(...) raises CodegenError naming controller.solver and what is allowed.
 """
 
 from __future__ import annotations
@@ -391,7 +401,21 @@ class CompiledSqp:
             ]
 
         path, name = library_for(factory, structure)
+        try:
+            self._load(path, name)
+        except (OSError, AttributeError, ValueError, CodegenError) as exc:
+            # A library that does not load (truncated or edited by hand; never one of ours
+            # half-written): built again in its place, once.
+            try:
+                path.unlink()
+            except OSError:
+                msg = f"controller.solver = 'sqp_codegen': {path} does not load ({exc})"
+                raise CodegenError(msg) from exc
+            path, name = library_for(factory, structure)
+            self._load(path, name)
         self.library_path = path
+
+    def _load(self, path: Path, name: str) -> None:
         self._lib = _Library(path, name, self._inp, self._out)
         self._plib = _Library(path, f"{name}_predict", self._pinp, self._pout)
         self._glib = _Library(path, f"{name}_grad", self._pinp, self._gout)

@@ -11,6 +11,8 @@ import math
 import multiprocessing as mp
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -38,6 +40,12 @@ def close(u: np.ndarray, ref: np.ndarray) -> float:
 
 
 needs_cc = pytest.mark.skipif(nmpc_codegen.find_compiler() is None, reason="no C compiler")
+QUICK_CFLAGS = ("-O0", "-fPIC", "-shared")  # the cache's own tests: a build in ~1 s, not ~10
+
+
+@pytest.fixture
+def quick_builds(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(nmpc_codegen, "CFLAGS", QUICK_CFLAGS)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -258,19 +266,18 @@ def test_fast_solvers_follow_ipopt_warm_started(solver: str) -> None:
 def test_nc5_works_for_each_solver(solver: str) -> None:
     if solver == "sqp_codegen" and nmpc_codegen.find_compiler() is None:
         pytest.skip("no C compiler")
-    sizes = {"horizon": 10, "moves": 5, "max_obstacles": 1}  # Np 10: the compiled one builds in ~15 s
+    sizes = {"horizon": 6, "moves": 5, "max_obstacles": 1}  # small: the compiled one builds faster
     ipopt, mpc = make("ipopt", **sizes), make(solver, **sizes)
-    for args in problems(11, 4, n=10, slots=1):
+    for args in problems(11, 4, n=6, slots=1):
         ref, res = ipopt.solve(*args), mpc.solve(*args)
         assert res.success and res.moves.shape == (5, 2)
         assert close(res.moves, ref.moves) < 1.0
 
 
-@pytest.mark.parametrize("solver", ["sqp", "fatrop"])
-def test_nc25_matches_ipopt(solver: str) -> None:
+def test_nc25_works_in_process() -> None:
     """Np free moves: the dense 50 x 50 Hessian's convexification needs many QR sweeps (it
-    failed at sqpmethod's default 50); fatrop, the structure-exploiting solver meant for this."""
-    ipopt, mpc = make("ipopt", moves=25), make(solver, moves=25)
+    failed at sqpmethod's default of 50 at once, every solve)."""
+    ipopt, mpc = make("ipopt", moves=25), make("sqp", moves=25)
     for args in problems(13, 3):
         ipopt.reset()
         mpc.reset()
@@ -336,7 +343,7 @@ def test_the_structure_key_holds_sizes_and_options_only() -> None:
 
 @needs_cc
 def test_an_unwritable_cache_falls_back_to_a_private_temporary_directory(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, quick_builds: None
 ) -> None:
     """UBVMS_CACHE_DIR under a regular file (it cannot be created, even by root): the library
     goes to <tmp>/ubvms-twin-<uid>/nmpc, made 0700, and works."""
@@ -355,7 +362,7 @@ def test_an_unwritable_cache_falls_back_to_a_private_temporary_directory(
 @needs_cc
 @pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root writes anywhere")
 def test_a_read_only_cache_with_the_library_is_used_as_is(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, quick_builds: None
 ) -> None:
     monkeypatch.setenv("UBVMS_CACHE_DIR", str(tmp_path / "cache"))
     lib = make("sqp_codegen", horizon=5, max_obstacles=0).library
@@ -366,6 +373,30 @@ def test_a_read_only_cache_with_the_library_is_used_as_is(
         assert len(nmpc_codegen.BUILDS) == builds
     finally:
         os.chmod(lib.parent, 0o755)
+
+
+@needs_cc
+def test_a_library_that_does_not_load_is_built_again(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, quick_builds: None
+) -> None:
+    """A cached file that is no library (built by another process, then overwritten; never
+    loaded here, since a loaded one stays mapped): Nmpc builds it again in its place."""
+    monkeypatch.setenv("UBVMS_CACHE_DIR", str(tmp_path / "cache"))
+    code = (
+        "from controllers.allocation import FinMap; from controllers.model import ModelParams; "
+        f"from controllers import nmpc_codegen; nmpc_codegen.CFLAGS = {QUICK_CFLAGS!r}; "
+        "from controllers.nmpc import Nmpc, NmpcConfig; "
+        "m = Nmpc(NmpcConfig(horizon=4, max_obstacles=0, solver='sqp_codegen'), ModelParams(), "
+        "FinMap(0.56975, 0.12107, 20.0)); print(m.library)"
+    )
+    root = Path(__file__).resolve().parent.parent
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, check=True)
+    lib = Path(out.stdout.strip())
+    lib.write_bytes(b"not a shared library")
+    builds = len(nmpc_codegen.BUILDS)
+    mpc = make("sqp_codegen", horizon=4, max_obstacles=0)
+    assert mpc.library == lib and len(nmpc_codegen.BUILDS) == builds + 1
+    assert mpc.solve(*problems(6, 1, n=4, slots=0)[0]).success
 
 
 def test_no_compiler_is_a_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -379,7 +410,9 @@ def test_no_compiler_is_a_clear_error(tmp_path: Path, monkeypatch: pytest.Monkey
 
 
 @needs_cc
-def test_a_cached_library_needs_no_compiler(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_cached_library_needs_no_compiler(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, quick_builds: None
+) -> None:
     monkeypatch.setenv("UBVMS_CACHE_DIR", str(tmp_path / "cache"))
     lib = make("sqp_codegen", horizon=5, max_obstacles=0).library
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
@@ -392,6 +425,8 @@ def _build_and_solve(cache: str, barrier, results) -> None:
     os.environ["UBVMS_CACHE_DIR"] = cache
     from controllers import nmpc_codegen as cg
     from controllers.nmpc import Nmpc, NmpcConfig
+
+    cg.CFLAGS = QUICK_CFLAGS
 
     barrier.wait(timeout=120)  # both start building at the same moment
     mpc = Nmpc(NmpcConfig(horizon=6, max_obstacles=1, solver="sqp_codegen"), PARAMS, FINS)

@@ -264,7 +264,10 @@ def test_the_shipped_studies_load_with_their_sizes() -> None:
     assert dict(sp.fixed)["sensors.camera.mode"] == "ideal"
     sr = sizes["sensor_realism"]
     assert len(sr.runs()) == 3 * 2 * 2 * 2 * len(sr.seeds) and len(sr.seeds) >= 20
-    assert all(min(s.seeds) >= 1000 for s in sizes.values())
+    # Held-out seeds, except the solver check: issue 12 defines "the same closed loop as IPOPT"
+    # on the tests' seeds 0-4, and it tunes nothing.
+    assert all(min(s.seeds) >= 1000 for name, s in sizes.items() if name != "solver_equivalence")
+    assert tuple(sizes["solver_equivalence"].seeds) == (0, 1, 2, 3, 4)
     # --seeds N takes the first N.
     assert load_study(STUDIES[0], seeds=2).seeds == load_study(STUDIES[0]).seeds[:2]
 

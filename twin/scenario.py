@@ -299,10 +299,9 @@ class ControllerConfig:
         "NMPC solver (controllers/nmpc.py), all giving IPOPT's input to ~1e-6: ipopt (the paper's, "
         "the reference); sqp (CasADi sqpmethod + qrqp, in-process, ~2x faster); sqp_codegen (the "
         "same generated as C, compiled once per problem structure and cached in $UBVMS_CACHE_DIR "
-        "or ~/.cache/ubvms-twin, ~15x faster at Nc = 1; needs a C compiler the first time); "
-        "fatrop (multiple shooting with CasADi's fatrop, for large Nc: ~2x faster than ipopt at "
-        "Nc = 25, slower at Nc <= 5)",
-        choices=("ipopt", "sqp", "sqp_codegen", "fatrop"),
+        "or ~/.cache/ubvms-twin, ~15x faster at Nc = 1, ~8x at Nc = 5; needs a C compiler the "
+        "first time). At Nc = 25 none is faster than ipopt",
+        choices=("ipopt", "sqp", "sqp_codegen"),
     )
     ts_s: float = _f(0.2, "control period Ts (s)", ge=0.01, le=2.0)
     np: int = _f(25, "prediction horizon Np (stages)", ge=1, le=200)
