@@ -41,6 +41,7 @@ bench: $(VENV)/.installed
 	$(BIN)/python bench/bench_physics.py
 	$(BIN)/python bench/bench_physics.py --integrator rk4
 	$(BIN)/python bench/bench_sensors.py
+	$(BIN)/python bench/bench_sensors.py --solver sqp_codegen
 	$(BIN)/python bench/bench_realistic.py
 	$(BIN)/python bench/bench_loop.py
 	$(BIN)/python bench/bench_recording.py

@@ -38,15 +38,22 @@ def main() -> None:
     parser.add_argument("scenario", nargs="?", default="scenarios/paper_curve_1obs.toml")
     parser.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per run")
     parser.add_argument("--repeats", type=int, default=2, help="best of this many runs each")
+    parser.add_argument(
+        "--solver", default=None, help="controller.solver for both runs (default: the scenario's)"
+    )
     args = parser.parse_args()
+    solver = {"controller.solver": f'"{args.solver}"'} if args.solver else {}
 
     best = {}
     for name, ov in (("ideal", IDEAL), ("realistic", REALISTIC)):
-        runs = [_run(args.scenario, args.seconds, ov) for _ in range(args.repeats)]
+        runs = [_run(args.scenario, args.seconds, {**ov, **solver}) for _ in range(args.repeats)]
         best[name] = max(runs, key=lambda r: r[0])
     rt_i, rt_r, s_r = best["ideal"][0], best["realistic"][0], best["realistic"][1]
     cam, son = s_r["sensors"]["camera"], s_r["sensors"]["sonar"]
-    print(f"scenario {args.scenario}, {args.seconds:g} s simulated, best of {args.repeats}")
+    print(
+        f"scenario {args.scenario}, {args.seconds:g} s simulated, best of {args.repeats}, "
+        f"solver {args.solver or 'as in the scenario'}"
+    )
     print(f"  ideal sensors:     {rt_i:6.1f}x real time")
     print(
         f"  realistic sensors: {rt_r:6.1f}x real time  ({cam['frames']} frames, {cam['full_frames']} full, "
