@@ -42,7 +42,8 @@ class AutopilotConfig:
     """Everything the scenario's ``[controller]`` section sets, resolved (SI units).
 
     ``track_timeout_s``: a track not updated for this long is dropped (None: never).
-    ``gate_m``: a detection farther than this from every track starts a new one (m).
+    ``gate_m``, ``gate_sigma``: a detection farther than gate_m + gate_sigma * (the track's
+    position std) from every track starts a new one (m; ObstacleTracker.associate).
     ``obstacle_slots``: how many tracks (the nearest) the NMPC takes.
     """
 
@@ -55,6 +56,7 @@ class AutopilotConfig:
     use_prior: bool = True
     reference_lead_m: float = 0.0
     gate_m: float = 1.0
+    gate_sigma: float = 0.0
     track_timeout_s: float | None = None
     obstacle_slots: int = 1
 
@@ -185,7 +187,11 @@ class Autopilot:
         Returns:
             The track id each detection went to, in order (a new id: a new track).
         """
-        ids = self.tracker.associate(list(detections), self.config.gate_m) if detections else []
+        ids = (
+            self.tracker.associate(list(detections), self.config.gate_m, self.config.gate_sigma)
+            if detections
+            else []
+        )
         for oid in ids:
             self.held[oid] = self.tracker.tracks[oid].position.copy()
         if self.config.track_timeout_s is not None:

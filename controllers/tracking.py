@@ -38,6 +38,12 @@ class TrackingConfig:
     # Upper bound of r_th,i (m); inf = the paper's unbounded growth. A radius that grows past the
     # vehicle leaves it where the logistic cost is flat, with no gradient to leave by.
     r_th_max_m: float = math.inf
+    # How r_th,i grows with the position uncertainty: "paper", r_th + growth * delta_i (delta in
+    # m^2); "sigma", r_th + sigma * sqrt(delta_i), the radius grown by that many standard
+    # deviations of the position (m): linear in the time since the last look for a track whose
+    # velocity is uncertain, where the paper's variance grows with its square.
+    radius_rule: str = "paper"
+    radius_sigma: float = 2.0
     init_velocity_std: float = 0.2  # velocity std of a track's first estimate (m/s)
     # The two-scan velocity start needs this much time between the two measurements (s): a
     # sector-scanning sonar sees an obstacle near the sector's edge at the end of one sweep and
@@ -216,8 +222,12 @@ class ObstacleTrack:
 
     @property
     def r_th(self) -> float:
-        """Robust safety radius r_th,i = min(r_th + growth * delta_i, r_th_max) (m)."""
-        return min(self.cfg.r_th_m + self.cfg.growth * self.delta, self.cfg.r_th_max_m)
+        """Robust safety radius (m): min(r_th + growth * delta_i, r_th_max) (the paper's rule), or
+        min(r_th + sigma * sqrt(delta_i), r_th_max) (``radius_rule = "sigma"``)."""
+        cfg = self.cfg
+        if cfg.radius_rule == "sigma":
+            return min(cfg.r_th_m + cfg.radius_sigma * math.sqrt(self.delta), cfg.r_th_max_m)
+        return min(cfg.r_th_m + cfg.growth * self.delta, cfg.r_th_max_m)
 
     def predict_horizon(self, n: int, ts: float, use_prior: bool = True) -> np.ndarray:
         """Obstacle positions (m) over the horizon, shape (n, 2): p + k ts v for k = 1..n (eq. 17).
@@ -265,12 +275,16 @@ class ObstacleTracker:
             else:
                 track.update(z, t)
 
-    def associate(self, detections: Sequence[tuple[float, float, float]], gate_m: float) -> list[int]:
+    def associate(
+        self, detections: Sequence[tuple[float, float, float]], gate_m: float, gate_sigma: float = 0.0
+    ) -> list[int]:
         """Absorb anonymous detections (x m, y m, stamp s), e.g. one sonar scan's.
 
         Each detection is compared with every track's position extrapolated to the detection's
         stamp; the pairing that minimises the summed distance (scipy's linear_sum_assignment) is
-        kept where a pair is closer than gate_m (m). Every other detection starts a new track.
+        kept where a pair is closer than the track's gate, gate_m + gate_sigma * sqrt(delta_i)
+        (m; delta_i its position variance, m^2: a track unseen for long, whose obstacle may have
+        gone far, takes detections from farther). Every other detection starts a new track.
 
         Returns:
             The track id each detection went to, in order.
@@ -284,9 +298,13 @@ class ObstacleTracker:
                 for i, (x, y, t) in enumerate(detections):
                     p = tr.position + (float(t) - tr.time) * tr.velocity
                     cost[i, j] = math.hypot(x - p[0], y - p[1])
+            gates = [
+                gate_m + gate_sigma * math.sqrt(self._tracks[oid].delta) if gate_sigma else gate_m
+                for oid in ids
+            ]
             rows, cols = linear_sum_assignment(cost)
             for i, j in zip(rows, cols, strict=True):
-                if cost[i, j] <= gate_m:
+                if cost[i, j] <= gates[j]:
                     x, y, t = detections[i]
                     self._tracks[ids[j]].update((x, y), t)
                     out[i] = ids[j]

@@ -343,9 +343,13 @@ class SonarDetector:
         min_returns: int = 2,
         max_radius_m: float = 1.0,
         bin_m: float = SonarParams.bin_m,
+        release_pings: int | None = None,
     ) -> None:
         """``sonar_offset_m``: the head in the body frame (x forward, y to port, m);
-        ``bin_m``: the sonar's range bin (m), the smallest radius reported."""
+        ``bin_m``: the sonar's range bin (m), the smallest radius reported;
+        ``release_pings``: None reports a scan's objects when the scan ends (``finish_scan``);
+        a number lets ``release`` report each object as soon as that many pings have passed
+        since the last one that echoed from it (the beam has left it)."""
         self.pool_center_m = (float(pool_center_m[0]), float(pool_center_m[1]))
         self.pool_size_m = (float(pool_size_m[0]), float(pool_size_m[1]))
         self.sonar_offset_m = (float(sonar_offset_m[0]), float(sonar_offset_m[1]))
@@ -354,8 +358,12 @@ class SonarDetector:
         self.min_returns = int(min_returns)
         self.max_radius_m = float(max_radius_m)
         self.bin_m = float(bin_m)
-        # One row per echo bin: point x, y; head x, y; ping time.
+        if release_pings is not None and release_pings < 1:
+            raise ValueError(f"SonarDetector: release_pings = {release_pings}: must be >= 1")
+        self.release_pings = release_pings
+        # One row per echo bin: point x, y; head x, y; ping time; ping number.
         self._rows: list[np.ndarray] = []
+        self._n_pings = 0
         self.scans = 0
         self.points = 0
         self.wall_points = 0
@@ -365,6 +373,7 @@ class SonarDetector:
         """Add a ping's echoes, placed with the vehicle pose (x m, y m, psi rad) believed at the
         ping's time (as a real system does: the vehicle's motion during a scan smears the scan
         only as much as that belief is wrong)."""
+        self._n_pings += 1
         n = len(ping.ranges_m)
         if n == 0:
             return
@@ -374,14 +383,48 @@ class SonarDetector:
         hx, hy = x + c * ox - s * oy, y + s * ox + c * oy
         b = psi + ping.angle_rad
         r = np.asarray(ping.ranges_m, dtype=float)
-        rows = np.empty((n, 5))
+        rows = np.empty((n, 6))
         rows[:, 0] = hx + r * math.cos(b)
         rows[:, 1] = hy + r * math.sin(b)
         rows[:, 2] = hx
         rows[:, 3] = hy
         rows[:, 4] = ping.t
+        rows[:, 5] = self._n_pings
         self._rows.append(rows)
         self.points += n
+
+    def _inside(self, rows: np.ndarray) -> np.ndarray:
+        """The rows not within ``wall_margin_m`` of the pool walls (nor outside the pool)."""
+        (cx, cy), (lx, ly) = self.pool_center_m, self.pool_size_m
+        m = self.wall_margin_m
+        return (np.abs(rows[:, 0] - cx) < lx / 2 - m) & (np.abs(rows[:, 1] - cy) < ly / 2 - m)
+
+    def release(self) -> list[SonarDetection]:
+        """The objects the beam has passed (``release_pings`` pings with no echo from them since
+        the last), reported now and taken out of the scan; [] when ``release_pings`` is None.
+        An object the scan's end cuts (a full turn's seam, a sector's edge) is reported by
+        ``finish_scan`` as before."""
+        if self.release_pings is None or not self._rows:
+            return []
+        rows = np.concatenate(self._rows)
+        inside = self._inside(rows)
+        self.wall_points += int(len(rows) - np.count_nonzero(inside))
+        rows = rows[inside]
+        if not len(rows):
+            self._rows = []
+            return []
+        done, keep = [], np.ones(len(rows), dtype=bool)
+        for idx in _single_linkage(rows[:, :2], self.cluster_eps_m):
+            if rows[idx, 5].max() > self._n_pings - self.release_pings:
+                continue  # the beam may still be on it
+            keep[idx] = False
+            if len(idx) >= self.min_returns:
+                det = self._detection(rows[idx])
+                if det is not None:
+                    done.append(det)
+        self._rows = [rows[keep]] if keep.any() else []
+        self.detections += len(done)
+        return done
 
     def finish_scan(self) -> list[SonarDetection]:
         """The scan's obstacles, one detection per cluster; clears the scan.
@@ -394,11 +437,9 @@ class SonarDetector:
         is half the cluster's width across the line of sight, at least ``bin_m``.
         """
         self.scans += 1
-        rows = np.concatenate(self._rows) if self._rows else np.empty((0, 5))
+        rows = np.concatenate(self._rows) if self._rows else np.empty((0, 6))
         self._rows = []
-        (cx, cy), (lx, ly) = self.pool_center_m, self.pool_size_m
-        m = self.wall_margin_m
-        inside = (np.abs(rows[:, 0] - cx) < lx / 2 - m) & (np.abs(rows[:, 1] - cy) < ly / 2 - m)
+        inside = self._inside(rows)
         self.wall_points += int(len(rows) - np.count_nonzero(inside))
         rows = rows[inside]
         out = []

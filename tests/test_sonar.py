@@ -368,6 +368,46 @@ def test_two_obstacles_give_two_detections() -> None:
     assert det.detections == 2 and det.scans == 1
 
 
+def test_object_delivery_reports_each_obstacle_once_the_beam_has_left_it() -> None:
+    """delivery = "object": the same detections as at the end of the scan, each reported a few
+    pings after the beam's last echo from it, not when the scan ends."""
+    obs = [(6.0, 4.35), (3.2, 7.6)]  # ahead and to port: seen at different head angles
+    tw = make_twin(obstacles=obs, state=(*CENTRE, 0.0))
+    params = SonarParams(sector_deg=360.0, step_deg=3.6)
+    release = math.ceil(2.0 * params.beam_h_deg / params.step_deg)
+    sonar = ScanningSonar(tw.model, tw.data, params, np.random.default_rng(9))
+    at_end, early = (
+        detector_for(tw),
+        SonarDetector(tw.scenario.pool.center_m, tw.scenario.pool.size_m, release_pings=release),
+    )
+    released: list[tuple[int, object]] = []
+    last_echo: dict[int, int] = {}
+    pings = one_scan(sonar)
+    for k, q in enumerate(pings):
+        at_end.add(q, tuple(tw.truth()[:3]))
+        early.add(q, tuple(tw.truth()[:3]))
+        released += [(k, d) for d in early.release()]
+        if len(q.ranges_m):
+            head = head_of(*tw.truth()[:3])
+            b = tw.truth()[2] + q.angle_rad
+            for i, (ox, oy) in enumerate(obs):
+                # an echo from obstacle i: the beam's bearing within its angular radius
+                ang = math.atan2(oy - head[1], ox - head[0])
+                if abs(wrap(b - ang)) < math.asin(RADIUS / math.hypot(ox - head[0], oy - head[1])) + 0.05:
+                    last_echo[i] = k
+    rest = early.finish_scan()
+    full = at_end.finish_scan()
+    assert len(full) == 2 and len(released) == 2 and rest == []
+    for k, d in released:
+        i = min(range(2), key=lambda j: math.hypot(d.x - obs[j][0], d.y - obs[j][1]))
+        # the same position and stamp as the end-of-scan detection of that obstacle
+        twin_d = min(full, key=lambda f: math.hypot(f.x - d.x, f.y - d.y))
+        assert math.hypot(d.x - twin_d.x, d.y - twin_d.y) < 1e-12 and d.t == twin_d.t
+        assert last_echo[i] < k <= last_echo[i] + release  # right after the beam left it
+        assert k < len(pings) - 5  # long before the scan ends
+    assert early.detections == at_end.detections == 2
+
+
 # ------------------------------------------------------------------ 5. own geoms
 def test_own_geoms_never_echo(monkeypatch) -> None:
     # Arm raised into the beam; nothing else within range (the walls are 6.5 m away).

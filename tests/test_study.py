@@ -264,6 +264,13 @@ def test_the_shipped_studies_load_with_their_sizes() -> None:
     assert dict(sp.fixed)["sensors.camera.mode"] == "ideal"
     sr = sizes["sensor_realism"]
     assert len(sr.runs()) == 3 * 2 * 2 * 2 * len(sr.seeds) and len(sr.seeds) >= 20
+    # Issue 16: both methods side by side up to 8 s at 50 seeds a point; the full factorial of
+    # the robust method's four changes.
+    rs = sizes["robust_sweep"]
+    assert len(rs.scenario_names) == 6 and len(rs.seeds) >= 50
+    assert max(dict(rs.grid)["sensors.sonar.scan_period_s"]) >= 8.0
+    ra = sizes["robust_ablation"]
+    assert len(ra.cells()) == 2 * 2**4 and dict(ra.fixed)["sensors.sonar.mode"] == "scanning"
     # Held-out seeds, except the solver check: issue 12 defines "the same closed loop as IPOPT"
     # on the tests' seeds 0-4, and it tunes nothing.
     assert all(min(s.seeds) >= 1000 for name, s in sizes.items() if name != "solver_equivalence")

@@ -267,3 +267,46 @@ def test_tracker_creates_and_updates_tracks_and_horizon_shapes() -> None:
             assert r_th[i] == tracks[oid].r_th
     # Track 1 was last measured at 2 s, track 3 at 4 s: track 1 is the more uncertain.
     assert r_th[0] > r_th[1]
+
+
+def test_sigma_radius_grows_with_the_position_std_and_the_paper_rule_with_its_variance() -> None:
+    """r_th_rule: "paper" is r_th + growth * delta (delta the largest eigenvalue of P_pos, m^2);
+    "sigma" is r_th + n * sqrt(delta). For a new track (velocity std s_v, no measurement since),
+    P_pos = R + s_v^2 t^2 in closed form: the paper's radius grows with t^2, sigma's with t."""
+    s_v, r = 0.2, MEAS_STD**2
+    paper = ObstacleTrack(
+        TrackingConfig(meas_std_m=MEAS_STD, accel_std=1e-9, init_velocity_std=s_v), (1.0, 2.0), 0.0
+    )
+    sigma = ObstacleTrack(
+        TrackingConfig(
+            meas_std_m=MEAS_STD, accel_std=1e-9, init_velocity_std=s_v, radius_rule="sigma", radius_sigma=2.0
+        ),
+        (1.0, 2.0),
+        0.0,
+    )
+    for t in (1.0, 2.76, 5.0, 8.0):
+        paper.predict(t)
+        sigma.predict(t)
+        var = r + s_v**2 * t**2
+        assert paper.r_th == pytest.approx(1.0 + 10.0 * var, rel=1e-6)
+        assert sigma.r_th == pytest.approx(1.0 + 2.0 * math.sqrt(var), rel=1e-6)
+    # at 8 s without a second look: 26.6 m against 4.2 m
+    assert paper.r_th > 25.0 and sigma.r_th < 4.3
+    capped = ObstacleTrack(TrackingConfig(radius_rule="sigma", r_th_max_m=1.5), (0.0, 0.0), 0.0)
+    capped.predict(30.0)
+    assert capped.r_th == 1.5
+
+
+def test_gate_grows_with_the_track_uncertainty() -> None:
+    """gate_sigma: a detection 1.5 m from a track unseen for 8 s (position std ~1.6 m) is that
+    track's with gate 1 m + 3 sigma, and a new track with the fixed 1 m gate; a fresh track
+    (std ~5 cm) keeps a gate of about 1 m."""
+    for gate_sigma, same in ((0.0, False), (3.0, True)):
+        tracker = ObstacleTracker(TrackingConfig(init_velocity_std=0.2))
+        assert tracker.associate([(2.0, 2.0, 0.0)], 1.0, gate_sigma) == [0]
+        tracker.predict(8.0)
+        ids = tracker.associate([(3.5, 2.0, 8.0)], 1.0, gate_sigma)
+        assert (ids == [0]) is same, (gate_sigma, ids)
+    fresh = ObstacleTracker(TrackingConfig())
+    fresh.associate([(0.0, 0.0, 0.0)], 1.0, 3.0)
+    assert fresh.associate([(1.3, 0.0, 0.0)], 1.0, 3.0) == [1]  # 1.3 m > 1 + 3 x 0.05 m

@@ -112,6 +112,9 @@ def autopilot_config(sc: Scenario, plant_fins: FinParams) -> AutopilotConfig:
             growth=c.r_th_growth,
             r_th_max_m=c.r_th_max_m,
             maneuver_nis=c.kf_maneuver_nis,
+            radius_rule=c.r_th_rule,
+            radius_sigma=c.r_th_sigma,
+            init_velocity_std=c.kf_start_velocity_std,
         ),
         nmpc=NmpcConfig(
             ts_s=round(c.ts_s / dt) * dt,  # the loop's Ts, a whole number of physics steps
@@ -129,6 +132,7 @@ def autopilot_config(sc: Scenario, plant_fins: FinParams) -> AutopilotConfig:
         use_prior=c.use_prior,
         reference_lead_m=c.reference_lead_m,
         gate_m=son.gate_m,
+        gate_sigma=son.gate_sigma,
         # A scanning sonar's tracks not seen for track_timeout_scans scans are dropped; the ideal
         # sonar's are kept (an obstacle out of range keeps its growing r_th).
         track_timeout_s=son.track_timeout_scans * son.device().scan_period_s if scanning else None,

@@ -322,6 +322,16 @@ class ControllerConfig:
         gt=0.0,
         le=100.0,
     )
+    r_th_rule: str = _f(
+        "paper",
+        "how r_th,i grows with a track's position variance delta_i (m^2): paper, r_th + r_th_growth "
+        "* delta_i; sigma, r_th + r_th_sigma * sqrt(delta_i) (that many standard deviations, m)",
+        choices=("paper", "sigma"),
+    )
+    r_th_sigma: float = _f(2.0, "standard deviations added to r_th for r_th_rule = sigma", ge=0.0, le=20.0)
+    kf_start_velocity_std: float = _f(
+        0.2, "velocity std of a new track until its second look starts its velocity (m/s)", gt=0.0, le=10.0
+    )
     reference_lead_m: float = _f(
         0.0,
         "how far the horizon reference may run ahead of the closest path point (m); 0 = the paper's "
@@ -442,8 +452,20 @@ class SonarConfig:
     )
     cluster_eps_m: float = _f(0.3, "scanning: echoes closer than this form one object (m)", gt=0.0, le=5.0)
     min_returns: int = _f(2, "scanning: echoes an object needs to be reported", ge=1, le=1000)
+    delivery: str = _f(
+        "scan",
+        "scanning: when the detector reports an object: scan, all at the end of each scan; object, "
+        "each as soon as the beam has passed it (two beam widths with no echo from it)",
+        choices=("scan", "object"),
+    )
     gate_m: float = _f(
         1.0, "scanning: a detection farther than this from every track starts a new one (m)", gt=0.0, le=20.0
+    )
+    gate_sigma: float = _f(
+        0.0,
+        "scanning: the gate grows by this many of the track's position standard deviations (0: gate_m alone)",
+        ge=0.0,
+        le=20.0,
     )
     track_timeout_scans: float = _f(
         3.0, "scanning: a track not seen for this many scan periods is dropped", gt=0.0, le=1000.0

@@ -131,6 +131,12 @@ class ObstacleSensing:
                 cluster_eps_m=cfg.cluster_eps_m,
                 min_returns=cfg.min_returns,
                 bin_m=cfg.bin_m,
+                # "object": reported once the beam is two beam widths past the last echo
+                release_pings=(
+                    max(1, math.ceil(2.0 * params.beam_h_deg / params.step_deg))
+                    if cfg.delivery == "object"
+                    else None
+                ),
             )
             self.scan_period_s = params.scan_period_s
             self.scan_steps = 0
@@ -171,6 +177,10 @@ class ObstacleSensing:
                 believed = (float(p[0]), float(p[1]), float(p[2]))
                 self.detector.add(ping, believed)
                 placed.append((ping, believed))
+                early = self.detector.release()  # [] unless delivery = "object"
+                if early:
+                    self.detections += len(early)
+                    scans.append([(d.x, d.y, d.t) for d in early])
             if ping.end_of_scan:
                 found = self.detector.finish_scan()
                 self.detections += len(found)
