@@ -507,6 +507,12 @@ def ipopt_options(cfg: NmpcConfig) -> dict:
 _Solution = tuple[np.ndarray, float, np.ndarray, bool, str, int]
 
 
+def move_range(fins: FinMap, moves: int) -> np.ndarray:
+    """The largest |f_u| (N) and |f_r| (N m) of every move, [2 T, 2 a T] repeated: IPOPT's input
+    bounds, and du/dv of the SQP problems' scaled moves (``build_sqp_problem``)."""
+    return np.tile([2 * fins.max_thrust_n, 2 * fins.lever_arm_m * fins.max_thrust_n], moves)
+
+
 class _IpoptBackend:
     """The paper's IPOPT on the unscaled problem, bounds on the inputs and the fin thrusts."""
 
@@ -516,9 +522,9 @@ class _IpoptBackend:
         nlp = {"x": prob.w, "p": prob.p, "f": prob.f, "g": prob.g}
         self._solver = ca.nlpsol("nmpc", "ipopt", nlp, ipopt_options(cfg))
         self._predict = ca.Function("predict", [prob.w, prob.p], [prob.x_pred])
-        a, t_max, nc = fins.lever_arm_m, fins.max_thrust_n, cfg.moves
-        self._lbx = np.tile([-2 * t_max, -2 * a * t_max], nc)
-        self._ubx = np.tile([2 * t_max, 2 * a * t_max], nc)
+        t_max, nc = fins.max_thrust_n, cfg.moves
+        self._ubx = move_range(fins, nc)
+        self._lbx = -self._ubx
         self._lbg = np.full(2 * nc, -t_max)
         self._ubg = np.full(2 * nc, t_max)
         self._n = 2 * nc
@@ -565,7 +571,7 @@ class _SqpBackend:
         self._predict = ca.Function("predict", [prob.w, prob.p], [prob.x_pred]).expand()
         self._grad = ca.Function("grad", [prob.w, prob.p], [ca.gradient(prob.f, prob.w)]).expand()
         nc = cfg.moves
-        self.scale = np.tile([2 * fins.max_thrust_n, 2 * fins.lever_arm_m * fins.max_thrust_n], nc)
+        self.scale = move_range(fins, nc)
         self._bounds = [np.full(2 * nc, -np.inf), np.full(2 * nc, np.inf), -np.ones(2 * nc), np.ones(2 * nc)]
         self._n = 2 * nc
 

@@ -351,7 +351,7 @@ class CompiledSqp:
         npar = self.layout.size
         self._np, self._nw = npar, nw
         self._f = 2 * nw + ng  # where the cost is in the output
-        self.scale = np.tile([2 * fins.max_thrust_n, 2 * fins.lever_arm_m * fins.max_thrust_n], nc)
+        self.scale = nmpc.move_range(fins, nc)
         # input [p | w0 | lam_x0 | lam_g0]; output [w | lam_x | lam_g | f | x_pred]: w in N and
         # N m (scaled inside), so the warm start goes in and comes out as one block
         self._inp = np.zeros(npar + nw + nw + ng)

@@ -406,6 +406,10 @@ class SonarDetector:
         ``finish_scan`` as before."""
         if self.release_pings is None or not self._rows:
             return []
+        if self._rows[0][0, 5] > self._n_pings - self.release_pings:
+            # Even the oldest pending echo is recent, so every cluster is still in the beam:
+            # nothing to cluster yet (this runs at every ping).
+            return []
         rows = np.concatenate(self._rows)
         inside = self._inside(rows)
         self.wall_points += int(len(rows) - np.count_nonzero(inside))
