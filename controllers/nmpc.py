@@ -5,6 +5,12 @@
 
     J_c = sum_i  q_c  / (1 + exp(k (|p_k - o_i|      - r_th,i)))     (obstacle's current estimate)
                + q_cp / (1 + exp(k (|p_k - o_i,k^pre| - r_th,i)))     (its a-priori prediction at stage k)
+        + sum_w  q_w  / (1 + exp(k_w (d_w(p_k)       - r_w)))       (the pool's four walls; not the paper's)
+
+d_w is the distance from the stage's position to wall w (the pool's inner faces, known, like the
+sonar's wall mask), r_w the distance at which the wall cost is half its weight, k_w its own
+sharpness (a wall is certain: sharper than an obstacle's estimate). The paper's NMPC
+knows no walls: q_w = 0 (the default) leaves its cost as it was, term by term (adds exact zeros).
 
 Move blocking: ``moves`` (Nc) free inputs, each held over an equal block of the
 ``horizon`` (Np) stages; Nc = 1 is the paper's setting. F is one RK4 step of the
@@ -107,6 +113,11 @@ class NmpcConfig:
     solver: str = "ipopt"  # one of SOLVERS
     max_iter: int = 100
     max_obstacles: int = 3  # obstacle slots compiled into the problem
+    q_wall: float = 0.0  # wall weight per wall and stage (0: the paper's NMPC, no walls)
+    wall_distance_m: float = 0.8  # vehicle centre to wall where the wall cost is q_wall / 2 (m)
+    wall_k: float = 20.0  # the wall cost's logistic sharpness (1/m)
+    # the pool's inner faces [x_min, x_max, y_min, y_max] (m, world); far away when unknown
+    walls: tuple[float, float, float, float] = (-1e4, 1e4, -1e4, 1e4)
 
 
 @dataclass
@@ -129,7 +140,9 @@ class ParamLayout:
     Per solve: ``x0`` (6), ``d`` (3), ``u_prev`` (2), ``xref`` (Np x 6, row k = stage k + 1),
     ``o_now`` (m x 2), ``o_pre`` (m x Np x 2), ``r_th`` (m), ``w_c`` (m, q_c per slot, 0 =
     unused), ``w_cp`` (m, q_cp per slot, 0 = no prior). Per problem: ``qx`` (6), ``qu`` (2),
-    ``k``, ``lever_arm`` (a), ``ts``, ``model`` (m11 m22 m33 d11 d22 d33). Each block, as a
+    ``k``, ``lever_arm`` (a), ``ts``, ``model`` (m11 m22 m33 d11 d22 d33), ``walls`` ([x_min,
+    x_max, y_min, y_max]), ``w_wall`` (q_wall), ``r_wall`` (wall_distance_m), ``k_wall``
+    (wall_k). Each block, as a
     row-major (C-order) array of the shape given, is a contiguous slice of the vector.
     """
 
@@ -152,6 +165,10 @@ class ParamLayout:
             ("t_max", (1,)),
             ("ts", (1,)),
             ("model", (6,)),
+            ("walls", (4,)),
+            ("w_wall", (1,)),
+            ("r_wall", (1,)),
+            ("k_wall", (1,)),
         ]
         self.shapes = dict(shapes)
         self.slices: dict[str, slice] = {}
@@ -189,9 +206,12 @@ def block_index(horizon: int, moves: int) -> list[int]:
     return [min(k * moves // horizon, moves - 1) for k in range(horizon)]
 
 
-def _stage(x, u, d, model, h, xref_k, o_now, o_pre_k, r_th, w_c, w_cp, qx, kk) -> tuple:
+def _stage(
+    x, u, d, model, h, xref_k, o_now, o_pre_k, r_th, w_c, w_cp, qx, kk, walls, w_wall, r_wall, k_wall
+) -> tuple:
     """One stage: the next state (RK4 over h) and its cost terms, in the order they are summed.
-    ``o_now`` and ``o_pre_k`` are (2, m): the obstacles now and their predictions at this stage."""
+    ``o_now`` and ``o_pre_k`` are (2, m): the obstacles now and their predictions at this stage;
+    ``walls`` [x_min, x_max, y_min, y_max], weighted by ``w_wall`` (0: no wall terms' effect)."""
     x = rk4_step(lambda s: state_derivative_casadi(s, u, d, model), x, h)
     e = x - xref_k
     terms = [ca.bilin(ca.diag(qx), e, e)]
@@ -202,12 +222,28 @@ def _stage(x, u, d, model, h, xref_k, o_now, o_pre_k, r_th, w_c, w_cp, qx, kk) -
         # inf / inf in its gradient far from an obstacle.
         terms.append(w_c[i] * 0.5 * (1 - ca.tanh(0.5 * kk * (dn - r_th[i]))))
         terms.append(w_cp[i] * 0.5 * (1 - ca.tanh(0.5 * kk * (dp - r_th[i]))))
+    for dw in (x[0] - walls[0], walls[1] - x[0], x[1] - walls[2], walls[3] - x[1]):
+        terms.append(w_wall * 0.5 * (1 - ca.tanh(0.5 * k_wall * (dw - r_wall))))
     return x, terms
 
 
 # The stage function's shared input c, in order (ParamLayout block names and sizes, m slots).
 def _shared_blocks(m: int) -> dict[str, int]:
-    return {"d": 3, "model": 6, "ts": 1, "o_now": 2 * m, "r_th": m, "w_c": m, "w_cp": m, "qx": 6, "k": 1}
+    return {
+        "d": 3,
+        "model": 6,
+        "ts": 1,
+        "o_now": 2 * m,
+        "r_th": m,
+        "w_c": m,
+        "w_cp": m,
+        "qx": 6,
+        "k": 1,
+        "walls": 4,
+        "w_wall": 1,
+        "r_wall": 1,
+        "k_wall": 1,
+    }
 
 
 def stage_function(m: int) -> ca.Function:
@@ -237,6 +273,10 @@ def stage_function(m: int) -> ca.Function:
         v["w_cp"],
         v["qx"],
         v["k"][0],
+        v["walls"],
+        v["w_wall"][0],
+        v["r_wall"][0],
+        v["k_wall"][0],
     )
     cost = terms[0]
     for t in terms[1:]:
@@ -303,6 +343,10 @@ def build_problem(horizon: int, moves: int, max_obstacles: int) -> Problem:
             blk("w_cp"),
             blk("qx"),
             blk("k")[0],
+            blk("walls"),
+            blk("w_wall")[0],
+            blk("r_wall")[0],
+            blk("k_wall")[0],
         )
         xs.append(x)
         for t in terms:
@@ -633,6 +677,10 @@ class Nmpc:
         v["t_max"][:] = fins.max_thrust_n
         v["ts"][:] = cfg.ts_s
         v["model"][:] = (model.m11, model.m22, model.m33, model.d11, model.d22, model.d33)
+        v["walls"][:] = cfg.walls
+        v["w_wall"][:] = cfg.q_wall
+        v["r_wall"][:] = cfg.wall_distance_m
+        v["k_wall"][:] = cfg.wall_k
         # Per solve, x0 ... r_th are one contiguous block, written by one np.concatenate; the
         # unused obstacle slots get fillers (far away, r_th 1, weight 0).
         sl = self.layout.slices

@@ -45,6 +45,11 @@ class TrackingConfig:
     radius_rule: str = "paper"
     radius_sigma: float = 2.0
     init_velocity_std: float = 0.2  # velocity std of a track's first estimate (m/s)
+    # Reachability (not the paper's): r_th,i grows at least by this speed times the time since the
+    # track's last measurement (m/s; 0 = off). A track that looks static is confident in its
+    # velocity, so its variance barely grows, yet the obstacle may start moving at any time: at a
+    # look every 8 s one starting at 0.15 m/s comes 1.2 m closer unseen.
+    reach_speed_mps: float = 0.0
     # The two-scan velocity start needs this much time between the two measurements (s): a
     # sector-scanning sonar sees an obstacle near the sector's edge at the end of one sweep and
     # again at the start of the next, a fraction of a second later, and a finite difference over
@@ -223,11 +228,17 @@ class ObstacleTrack:
     @property
     def r_th(self) -> float:
         """Robust safety radius (m): min(r_th + growth * delta_i, r_th_max) (the paper's rule), or
-        min(r_th + sigma * sqrt(delta_i), r_th_max) (``radius_rule = "sigma"``)."""
+        min(r_th + sigma * sqrt(delta_i), r_th_max) (``radius_rule = "sigma"``); with
+        ``reach_speed_mps`` the growth is at least that speed times the time since the last
+        measurement (at the filter's latest time)."""
         cfg = self.cfg
         if cfg.radius_rule == "sigma":
-            return min(cfg.r_th_m + cfg.radius_sigma * math.sqrt(self.delta), cfg.r_th_max_m)
-        return min(cfg.r_th_m + cfg.growth * self.delta, cfg.r_th_max_m)
+            grow = cfg.radius_sigma * math.sqrt(self.delta)
+        else:
+            grow = cfg.growth * self.delta
+        if cfg.reach_speed_mps:
+            grow = max(grow, cfg.reach_speed_mps * max(0.0, self._t - self.last_update_t))
+        return min(cfg.r_th_m + grow, cfg.r_th_max_m)
 
     def predict_horizon(self, n: int, ts: float, use_prior: bool = True) -> np.ndarray:
         """Obstacle positions (m) over the horizon, shape (n, 2): p + k ts v for k = 1..n (eq. 17).

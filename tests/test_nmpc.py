@@ -29,9 +29,13 @@ def codegen_cache(tmp_path_factory: pytest.TempPathFactory):
 
 
 def closed_loop_on_model(
-    obstacle: tuple[float, float] | None, seconds: float = 45.0, lead_m: float = 2.0, solver: str = "ipopt"
+    obstacle: tuple[float, float] | None,
+    seconds: float = 45.0,
+    lead_m: float = 2.0,
+    solver: str = "ipopt",
+    **nmpc: object,
 ) -> dict:
-    cfg = NmpcConfig(max_obstacles=1, solver=solver)
+    cfg = NmpcConfig(max_obstacles=1, solver=solver, **nmpc)  # type: ignore[arg-type]
     mpc = Nmpc(cfg, PARAMS, FINS)
     mpc.reset()
     path = SplinePath([(0.0, 0.0), (10.0, 0.0)], extension_m=5.0)
@@ -124,3 +128,43 @@ def test_the_fast_solvers_fly_ipopts_closed_loop(solver: str) -> None:
     assert run["d"].min() == pytest.approx(ref["d"].min(), abs=1e-5)
     if solver == "sqp_codegen":
         assert np.median(run["times"]) < np.median(ref["times"]) / 2
+
+
+# A pool whose east wall stands across the straight path at x = 5 m (the others far off).
+EAST_WALL = (-20.0, 5.0, -20.0, 20.0)
+
+
+def test_the_wall_cost_stops_the_vehicle_before_a_wall_across_its_path() -> None:
+    """The reference runs on through the wall. The paper's NMPC (q_wall = 0) knows no walls
+    and drives through x = 5 m; with q_wall = 300 per wall and stage, half of it 0.8 m from
+    the wall (sharpness 20 1/m), the vehicle stops short of it: its centre more than the
+    hull's corner (0.59 m) away, and inside 1.1 m (where the cost is 0.25 % of its weight): it
+    stops where the wall's cost balances the reference's pull, not before."""
+    blind = closed_loop_on_model(None, seconds=40.0, walls=EAST_WALL)
+    assert blind["x"].max() > 5.5
+    seen = closed_loop_on_model(None, seconds=40.0, walls=EAST_WALL, q_wall=300.0)
+    assert all(seen["ok"])
+    assert 5.0 - seen["x"].max() > 0.59
+    assert 5.0 - seen["x"].max() < 1.1
+    assert np.abs(seen["y"]).max() < 0.05  # straight on, no swerve
+
+
+def test_a_zero_wall_weight_is_the_papers_nmpc_to_the_last_bit() -> None:
+    """q_wall = 0 adds exact zeros to the cost and its derivatives: the same inputs as with
+    the walls far away, bit for bit, though the wall is in the vehicle's way."""
+    far = closed_loop_on_model((4.0, -0.5), seconds=20.0)
+    near = closed_loop_on_model((4.0, -0.5), seconds=20.0, walls=EAST_WALL, q_wall=0.0)
+    assert np.array_equal(far["x"], near["x"]) and np.array_equal(far["y"], near["y"])
+
+
+@pytest.mark.parametrize("solver", ["sqp", "sqp_codegen"])
+def test_the_fast_solvers_agree_with_ipopt_on_the_wall_cost(solver: str) -> None:
+    if solver == "sqp_codegen":
+        from controllers.nmpc_codegen import find_compiler
+
+        if find_compiler() is None:
+            pytest.skip("no C compiler")
+    ref = closed_loop_on_model(None, seconds=30.0, walls=EAST_WALL, q_wall=300.0)
+    run = closed_loop_on_model(None, seconds=30.0, walls=EAST_WALL, q_wall=300.0, solver=solver)
+    assert all(run["ok"])
+    assert np.abs(run["x"] - ref["x"]).max() < 1e-5 and np.abs(run["y"] - ref["y"]).max() < 1e-5

@@ -275,6 +275,10 @@ def test_the_shipped_studies_load_with_their_sizes() -> None:
     # on the tests' seeds 0-4, and it tunes nothing.
     assert all(min(s.seeds) >= 1000 for name, s in sizes.items() if name != "solver_equivalence")
     assert tuple(sizes["solver_equivalence"].seeds) == (0, 1, 2, 3, 4)
+    # Tuning is done on seeds no measuring study uses.
+    tuned = {seed for name, s in sizes.items() if name.startswith("tuning_") for seed in s.seeds}
+    measured = {seed for name, s in sizes.items() if not name.startswith("tuning_") for seed in s.seeds}
+    assert tuned and not tuned & measured, sorted(tuned & measured)
     # --seeds N takes the first N.
     assert load_study(STUDIES[0], seeds=2).seeds == load_study(STUDIES[0]).seeds[:2]
 

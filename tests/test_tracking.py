@@ -310,3 +310,24 @@ def test_gate_grows_with_the_track_uncertainty() -> None:
     fresh = ObstacleTracker(TrackingConfig())
     fresh.associate([(0.0, 0.0, 0.0)], 1.0, 3.0)
     assert fresh.associate([(1.3, 0.0, 0.0)], 1.0, 3.0) == [1]  # 1.3 m > 1 + 3 x 0.05 m
+
+
+def test_reach_speed_grows_r_th_with_the_time_unseen_even_for_a_confident_static_track() -> None:
+    """A track seen static for many scans is confident in its velocity: its sigma radius barely
+    grows between looks. With reach_speed_mps = v, r_th = 1 + max(2 sigma, v (t - t_last)): the
+    distance an obstacle that starts moving right after the last look can have come, reset by
+    the next measurement."""
+    cfg = dict(meas_std_m=MEAS_STD, accel_std=0.01, radius_rule="sigma", radius_sigma=2.0)
+    plain = ObstacleTrack(TrackingConfig(**cfg), (3.0, 1.0), 0.0)
+    reach = ObstacleTrack(TrackingConfig(**cfg, reach_speed_mps=0.2), (3.0, 1.0), 0.0)
+    for tr in (plain, reach):
+        for k in range(1, 6):  # five looks 2 s apart at a static obstacle
+            tr.predict(2.0 * k)
+            tr.update((3.0, 1.0), 2.0 * k)
+    assert reach.r_th == pytest.approx(plain.r_th)  # just seen: the Gaussian radius
+    for tr in (plain, reach):
+        tr.predict(18.0)  # 8 s unseen
+    assert plain.r_th < 2.0  # the filter alone: 1.76 m
+    assert reach.r_th == pytest.approx(1.0 + 0.2 * 8.0, rel=1e-9)
+    reach.update((3.0, 1.0), 18.0)
+    assert reach.r_th < 1.5  # seen again: back to the Gaussian radius

@@ -115,6 +115,7 @@ def autopilot_config(sc: Scenario, plant_fins: FinParams) -> AutopilotConfig:
             radius_rule=c.r_th_rule,
             radius_sigma=c.r_th_sigma,
             init_velocity_std=c.kf_start_velocity_std,
+            reach_speed_mps=c.r_th_reach_speed_mps,
         ),
         nmpc=NmpcConfig(
             ts_s=round(c.ts_s / dt) * dt,  # the loop's Ts, a whole number of physics steps
@@ -127,6 +128,10 @@ def autopilot_config(sc: Scenario, plant_fins: FinParams) -> AutopilotConfig:
             k=c.k,
             solver=c.solver,
             max_obstacles=slots,
+            q_wall=c.q_wall,
+            wall_distance_m=c.wall_distance_m,
+            wall_k=c.wall_k,
+            walls=pool_walls(sc),
         ),
         use_eso=c.use_eso,
         use_prior=c.use_prior,
@@ -138,6 +143,13 @@ def autopilot_config(sc: Scenario, plant_fins: FinParams) -> AutopilotConfig:
         track_timeout_s=son.track_timeout_scans * son.device().scan_period_s if scanning else None,
         obstacle_slots=slots,
     )
+
+
+def pool_walls(sc: Scenario) -> tuple[float, float, float, float]:
+    """The pool's inner faces [x_min, x_max, y_min, y_max] (m, world): known to the vehicle, as
+    the scanning sonar's wall mask knows them."""
+    (lx, ly), (cx, cy) = sc.pool.size_m, sc.pool.center_m
+    return (cx - lx / 2, cx + lx / 2, cy - ly / 2, cy + ly / 2)
 
 
 def timeseries_columns(n_obstacles: int) -> list[str]:

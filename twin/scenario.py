@@ -322,6 +322,21 @@ class ControllerConfig:
         gt=0.0,
         le=100.0,
     )
+    q_wall: float = _f(
+        0.0,
+        "weight of each pool wall's logistic cost, per stage, on the distance from the vehicle's "
+        "centre to the wall (not the paper's: 0 = its NMPC, which knows no walls)",
+        ge=0.0,
+        le=1e6,
+    )
+    wall_distance_m: float = _f(
+        0.8,
+        "distance from the vehicle's centre to a wall where its cost is q_wall / 2 (m; the hull's "
+        "corner is 0.59 m from the centre)",
+        gt=0.0,
+        le=10.0,
+    )
+    wall_k: float = _f(20.0, "logistic sharpness of the wall cost (1/m)", gt=0.0, le=1000.0)
     r_th_rule: str = _f(
         "paper",
         "how r_th,i grows with a track's position variance delta_i (m^2): paper, r_th + r_th_growth "
@@ -329,6 +344,13 @@ class ControllerConfig:
         choices=("paper", "sigma"),
     )
     r_th_sigma: float = _f(2.0, "standard deviations added to r_th for r_th_rule = sigma", ge=0.0, le=20.0)
+    r_th_reach_speed_mps: float = _f(
+        0.0,
+        "r_th,i grows at least by this speed x the time since the track's last measurement (m/s; "
+        "an obstacle that may start moving unseen; 0 = the paper's, off)",
+        ge=0.0,
+        le=10.0,
+    )
     kf_start_velocity_std: float = _f(
         0.2, "velocity std of a new track until its second look starts its velocity (m/s)", gt=0.0, le=10.0
     )
