@@ -142,8 +142,8 @@ class ParamLayout:
     unused), ``w_cp`` (m, q_cp per slot, 0 = no prior). Per problem: ``qx`` (6), ``qu`` (2),
     ``k``, ``lever_arm`` (a), ``ts``, ``model`` (m11 m22 m33 d11 d22 d33), ``walls`` ([x_min,
     x_max, y_min, y_max]), ``w_wall`` (q_wall), ``r_wall`` (wall_distance_m), ``k_wall``
-    (wall_k). Each block, as a
-    row-major (C-order) array of the shape given, is a contiguous slice of the vector.
+    (wall_k). Each block, as a row-major (C-order) array of the shape given, is a contiguous
+    slice of the vector.
     """
 
     def __init__(self, horizon: int, max_obstacles: int) -> None:

@@ -55,6 +55,12 @@ class TrackingConfig:
     # again at the start of the next, a fraction of a second later, and a finite difference over
     # that gap is mostly noise (2 R / dt^2 in the velocity variance).
     min_start_baseline_s: float = 1.0
+    # The two-scan start's velocity variance for the velocity change over the gap dt (not the
+    # paper's: it starts no velocity): None, (accel_std dt / 2)^2, an acceleration held over the
+    # half gap; a period Ts (s), accel_std^2 Ts dt / 2, the filter's own white-acceleration
+    # model predicted every Ts (_process_noise) over the half gap. At an 8 s look and Ts = 0.2 s
+    # that is a std of 0.045 m/s instead of 0.2 m/s.
+    start_gap_period_s: float | None = None
     # Manoeuvre detection: a measurement whose normalised innovation squared exceeds this
     # restarts the track from its last two measurements (the two-scan start again). None = off.
     # 13.8 is the chi-square 99.9 % point for 2 degrees of freedom.
@@ -184,7 +190,9 @@ class ObstacleTrack:
         dt = t2 - self._first_t
         r = self.cfg.meas_std_m**2
         v = (z2 - self._first_z) / dt
-        p_cov = np.array([[r, r / dt], [r / dt, 2.0 * r / dt**2 + (self.cfg.accel_std * dt / 2.0) ** 2]])
+        ts = self.cfg.start_gap_period_s
+        gap = (self.cfg.accel_std * dt / 2.0) ** 2 if ts is None else self.cfg.accel_std**2 * ts * dt / 2.0
+        p_cov = np.array([[r, r / dt], [r / dt, 2.0 * r / dt**2 + gap]])
         x = np.concatenate([z2, v]).reshape(4, 1)
         p = np.kron(p_cov, np.eye(2))
         if lag > 0.0:

@@ -42,15 +42,16 @@ def test_at_a_5_s_scan_the_paper_method_hits_an_obstacle_and_the_robust_one_does
 
 def test_the_wall_and_reach_keys_reach_the_autopilot_and_default_to_the_paper() -> None:
     """controller.q_wall / wall_distance_m / wall_k go to the NMPC with the pool's inner faces,
-    r_th_reach_speed_mps and kf_start_velocity_std to the tracks; unset, the NMPC knows no walls
-    and r_th has no reachability growth (the paper's)."""
+    r_th_reach_speed_mps, kf_start_velocity_std and kf_start_gap_noise to the tracks; unset,
+    the NMPC knows no walls, r_th has no reachability growth and the two-scan start holds the
+    acceleration over the gap (the paper scenarios')."""
     from twin.loop import autopilot_config
     from twin.world import FinParams
 
     fins = FinParams(gain_n_per_hz=0.57, lever_arm_m=0.12, time_constant_s=0.1, max_hz=20.0)
     paper = autopilot_config(load_scenario(ROOT / "scenarios" / "paper_curve_3obs.toml"), fins)
     assert paper.nmpc.q_wall == 0.0 and paper.tracking.reach_speed_mps == 0.0
-    assert paper.tracking.init_velocity_std == 0.2
+    assert paper.tracking.init_velocity_std == 0.2 and paper.tracking.start_gap_period_s is None
     sc = load_scenario(
         ROOT / "scenarios" / "paper_curve_3obs_robust.toml",
         {
@@ -64,3 +65,4 @@ def test_the_wall_and_reach_keys_reach_the_autopilot_and_default_to_the_paper() 
     assert cfg.nmpc.walls == (-3.5, 10.5, -1.4000000000000004, 11.6)
     assert (cfg.nmpc.q_wall, cfg.nmpc.wall_distance_m, cfg.nmpc.wall_k) == (300.0, 0.9, 20.0)
     assert cfg.tracking.reach_speed_mps == 0.2 and cfg.tracking.init_velocity_std == 0.1
+    assert cfg.tracking.start_gap_period_s == cfg.nmpc.ts_s == 0.2  # kf_start_gap_noise = "filter"

@@ -331,3 +331,17 @@ def test_reach_speed_grows_r_th_with_the_time_unseen_even_for_a_confident_static
     assert reach.r_th == pytest.approx(1.0 + 0.2 * 8.0, rel=1e-9)
     reach.update((3.0, 1.0), 18.0)
     assert reach.r_th < 1.5  # seen again: back to the Gaussian radius
+
+
+def test_the_two_scan_start_velocity_variance_over_the_gap_follows_its_rule() -> None:
+    """Cov(v) of the two-scan start is 2 R / dt^2 plus the velocity change over half the gap:
+    (a dt / 2)^2 with the acceleration held ("held", the default), a^2 Ts dt / 2 with the
+    filter's own white acceleration predicted every Ts. At an 8 s gap: std 0.2 against 0.045 m/s."""
+    a, r, dt = 0.05, MEAS_STD**2, 8.0
+    for ts, extra in ((None, (a * dt / 2) ** 2), (TS, a**2 * TS * dt / 2)):
+        cfg = TrackingConfig(accel_std=a, meas_std_m=MEAS_STD, start_gap_period_s=ts)
+        track = ObstacleTrack(cfg, (6.0, 3.0), 0.0)
+        track.update((5.0, 3.0), dt)  # no prediction in between: the start's own covariance
+        np.testing.assert_allclose(track.kf.P[2, 2], 2 * r / dt**2 + extra, rtol=1e-12)
+        np.testing.assert_allclose(track.velocity, [-1.0 / dt, 0.0], atol=1e-12)
+    assert math.sqrt((a * dt / 2) ** 2) == pytest.approx(0.2) and math.sqrt(a**2 * TS * dt / 2) < 0.045

@@ -116,6 +116,7 @@ def autopilot_config(sc: Scenario, plant_fins: FinParams) -> AutopilotConfig:
             radius_sigma=c.r_th_sigma,
             init_velocity_std=c.kf_start_velocity_std,
             reach_speed_mps=c.r_th_reach_speed_mps,
+            start_gap_period_s=round(c.ts_s / dt) * dt if c.kf_start_gap_noise == "filter" else None,
         ),
         nmpc=NmpcConfig(
             ts_s=round(c.ts_s / dt) * dt,  # the loop's Ts, a whole number of physics steps

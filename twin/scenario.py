@@ -351,6 +351,13 @@ class ControllerConfig:
         ge=0.0,
         le=10.0,
     )
+    kf_start_gap_noise: str = _f(
+        "held",
+        "the two-scan start's velocity variance for the change over the gap dt: held, (kf_accel_std "
+        "dt / 2)^2 (an acceleration held over the half gap); filter, kf_accel_std^2 Ts dt / 2 (the "
+        "filter's own white acceleration, predicted every Ts)",
+        choices=("held", "filter"),
+    )
     kf_start_velocity_std: float = _f(
         0.2, "velocity std of a new track until its second look starts its velocity (m/s)", gt=0.0, le=10.0
     )
