@@ -393,11 +393,14 @@ class SonarDetector:
         self._rows.append(rows)
         self.points += n
 
-    def _inside(self, rows: np.ndarray) -> np.ndarray:
-        """The rows not within ``wall_margin_m`` of the pool walls (nor outside the pool)."""
+    def _drop_walls(self, rows: np.ndarray) -> np.ndarray:
+        """The rows not within ``wall_margin_m`` of the pool walls (nor outside the pool); the
+        others are counted in ``wall_points``."""
         (cx, cy), (lx, ly) = self.pool_center_m, self.pool_size_m
         m = self.wall_margin_m
-        return (np.abs(rows[:, 0] - cx) < lx / 2 - m) & (np.abs(rows[:, 1] - cy) < ly / 2 - m)
+        inside = (np.abs(rows[:, 0] - cx) < lx / 2 - m) & (np.abs(rows[:, 1] - cy) < ly / 2 - m)
+        self.wall_points += int(len(rows) - np.count_nonzero(inside))
+        return rows[inside]
 
     def release(self) -> list[SonarDetection]:
         """The objects the beam has passed (``release_pings`` pings with no echo from them since
@@ -410,10 +413,7 @@ class SonarDetector:
             # Even the oldest pending echo is recent, so every cluster is still in the beam:
             # nothing to cluster yet (this runs at every ping).
             return []
-        rows = np.concatenate(self._rows)
-        inside = self._inside(rows)
-        self.wall_points += int(len(rows) - np.count_nonzero(inside))
-        rows = rows[inside]
+        rows = self._drop_walls(np.concatenate(self._rows))
         if not len(rows):
             self._rows = []
             return []
@@ -441,11 +441,8 @@ class SonarDetector:
         is half the cluster's width across the line of sight, at least ``bin_m``.
         """
         self.scans += 1
-        rows = np.concatenate(self._rows) if self._rows else np.empty((0, 6))
+        rows = self._drop_walls(np.concatenate(self._rows) if self._rows else np.empty((0, 6)))
         self._rows = []
-        inside = self._inside(rows)
-        self.wall_points += int(len(rows) - np.count_nonzero(inside))
-        rows = rows[inside]
         out = []
         for idx in _single_linkage(rows[:, :2], self.cluster_eps_m):
             if len(idx) < self.min_returns:

@@ -101,6 +101,7 @@ def autopilot_config(sc: Scenario, plant_fins: FinParams) -> AutopilotConfig:
     son = sc.sensors.sonar
     scanning = son.mode == "scanning"
     slots = max(1, len(sc.obstacles) + SPARE_OBSTACLE_SLOTS if scanning else len(sc.obstacles))
+    ts = round(c.ts_s / dt) * dt  # the loop's Ts, a whole number of physics steps
     return AutopilotConfig(
         model=controller_model(sc),
         fins=fins,
@@ -116,10 +117,10 @@ def autopilot_config(sc: Scenario, plant_fins: FinParams) -> AutopilotConfig:
             radius_sigma=c.r_th_sigma,
             init_velocity_std=c.kf_start_velocity_std,
             reach_speed_mps=c.r_th_reach_speed_mps,
-            start_gap_period_s=round(c.ts_s / dt) * dt if c.kf_start_gap_noise == "filter" else None,
+            start_gap_period_s=ts if c.kf_start_gap_noise == "filter" else None,
         ),
         nmpc=NmpcConfig(
-            ts_s=round(c.ts_s / dt) * dt,  # the loop's Ts, a whole number of physics steps
+            ts_s=ts,
             horizon=c.np,
             moves=c.nc,
             qx=c.qx,
