@@ -21,6 +21,7 @@ from twin import native
 from twin.fluid import AddedMassSplit, Current, Disturbance, FluidModel
 from twin.rng import component_rng
 from twin.scenario import Scenario, load_scenario
+from twin.sim import Twin
 from twin.world import INTEGRATORS, POOL_XML, VEHICLE_PREFIX, VEHICLE_XML, rigid_body_inertia
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -122,8 +123,9 @@ def test_plugin_force_is_fluid_model_world_force(vehicle: dict) -> None:
     dofs, qadr = _root(model)
     d0, d1 = mujoco.MjData(plain), mujoco.MjData(model)
     rng = np.random.default_rng(7)
+    offsets = np.random.default_rng(8)  # its own stream: the draws above are unchanged
     worst = 0.0
-    for _ in range(250):
+    for k in range(250):
         t = float(rng.uniform(0.0, 400.0))
         qpos = model.qpos0.copy()
         qpos[qadr] = rng.uniform([-5.0, -5.0, -20.0], [5.0, 5.0, 20.0])
@@ -136,6 +138,11 @@ def test_plugin_force_is_fluid_model_world_force(vehicle: dict) -> None:
             d.time, d.qpos[:], d.qvel[:], d.qacc[:] = t, qpos, qvel, qacc
         native.set_body_force(model, d1, inst, f_u, f_r)
         assert d1.plugin_state[adr + native.FLUID_STATE_FU] == f_u
+        # A current offset on every other sample (twin.fluid.Current.set_offset, the same step).
+        ox, oy = offsets.uniform(-0.4, 0.4, 2) if k % 2 else (0.0, 0.0)
+        native.set_current_offset(model, d1, inst, ox, oy)
+        fluid.current.set_offset(ox, oy)
+        assert d1.plugin_state[adr + native.FLUID_STATE_CURRENT_VY] == oy
         got = (_passive(model, d1) - _passive(plain, d0))[dofs]
         np.testing.assert_array_equal(d1.qacc, qacc)  # untouched: the plugin saw the qacc set above
         want = fluid.world_force(t, qpos[qadr[2]], *qvel[dofs], qacc[dofs[0]], qacc[dofs[1]], f_u, f_r)
@@ -149,17 +156,25 @@ def test_plugin_force_is_fluid_model_world_force(vehicle: dict) -> None:
 
 
 def test_body_force_state_is_zeroed_on_reset_and_copied() -> None:
-    _, model, _ = _worlds(_scenario())
+    sc = _scenario()
+    _, model, _ = _worlds(sc)
+    inst = native.fluid_instance(model)
+    assert int(model.plugin_statenum[inst]) == native.FLUID_NSTATE == 4
     d = mujoco.MjData(model)
     native.set_body_force(model, d, native.FLUID_INSTANCE, 4.0, -0.5)
+    native.set_current_offset(model, d, native.FLUID_INSTANCE, 0.25, -0.125)
     adr = native.fluid_state_adr(model)
     dup = copy.copy(d)  # mj_copyData: the copy has its own plugin instance and the same state
-    assert list(dup.plugin_state[adr : adr + 2]) == [4.0, -0.5]
+    assert list(dup.plugin_state[adr : adr + 4]) == [4.0, -0.5, 0.25, -0.125]
     mujoco.mj_resetData(model, d)
-    assert list(d.plugin_state[adr : adr + 2]) == [0.0, 0.0]
-    # At rest at t = 0 (the paper's sinusoids are 0 there), heading 0: just the body force.
+    assert list(d.plugin_state[adr : adr + 4]) == [0.0, 0.0, 0.0, 0.0]
+    # At rest at t = 0 (the paper's sinusoids are 0 there), heading 0: the body force, and the
+    # damping and Munk moment of the water passing the hull at (0.25, -0.125) m/s.
     dofs, _ = _root(model)
-    np.testing.assert_allclose(_passive(model, dup)[dofs], [4.0, 0.0, -0.5], atol=1e-12)
+    v = sc.vehicle
+    ur, vr = -0.25, 0.125  # the hull's velocity relative to the water
+    want = [4.0 - v.d11 * ur, -v.d22 * vr, -0.5 - (v.m22 - v.m11) * ur * vr]
+    np.testing.assert_allclose(_passive(model, dup)[dofs], want, atol=1e-12)
     np.testing.assert_allclose(_passive(model, d)[dofs], [0.0, 0.0, 0.0], atol=1e-12)
 
 
@@ -421,3 +436,152 @@ def test_version_text() -> None:
     assert native._version_text(3_003_007) == "3.3.7"
     assert native._version_text(330) == "3.3.0"
     assert native._header_version(native.ctypes.CDLL(str(native.load()))) == mujoco.mj_version()
+
+
+# ------------------------------------------------- (f) the current offset: a step / gust fault
+# Moving water for the offset to add to (a steady and an oscillating current, the disturbance
+# with its random part), and an initial velocity: tests/test_physics_chunks.py's hard case.
+MOVING_WATER = {
+    "vehicle.initial_state": [0.5, 0.2, 0.3, 0.2, 0.05, 0.1],
+    "current.velocity_mps": [0.02, -0.01],
+    "current.amplitude_mps": [0.01, 0.015],
+    "current.period_s": 7.0,
+    "disturbance.random_std": [0.3, 0.2, 0.05],
+}
+# Current offsets (vx, vy) m/s from each time (s) on: a step, a second step, back to none.
+OFFSETS = ((0.0, 0.0, 0.0), (3.0, 0.12, -0.08), (6.0, -0.05, 0.1), (8.0, 0.0, 0.0))
+
+
+def _twin(fluid: str, **overrides: object) -> Twin:
+    return Twin(_scenario(**{"physics.fluid": fluid, **overrides}))
+
+
+def _run(tw: Twin, chunks: list[int], offsets: tuple | None) -> np.ndarray:
+    """Time and state after each chunk of physics steps, with the fins and body forces of (b)
+    and, unless ``offsets`` is None, the current offsets of that table (set at chunk starts)."""
+    out = []
+    for n in chunks:
+        t = tw.time
+        tw.set_fin_frequencies(*_schedule_at(FIN_SCHEDULE, t))
+        tw.set_body_force(*_schedule_at(BODY_FORCE, t))
+        if offsets is not None:
+            tw.set_current_offset(*_schedule_at(offsets, t))
+        tw.advance_steps(n)
+        out.append(np.r_[tw.time, tw.truth()])
+    return np.array(out)
+
+
+def _chunks(seconds: float, dt: float, seed: int = 5) -> list[int]:
+    rng = np.random.default_rng(seed)
+    chunks: list[int] = []
+    while sum(chunks) < round(seconds / dt):
+        chunks.append(int(rng.integers(1, 60)))
+    return chunks
+
+
+def test_current_offset_mid_run_plugin_matches_python_path() -> None:
+    """10 s in chunks, the offset stepped at 3 s and 6 s and removed at 8 s: Twin in plugin mode
+    against the Python reference, to tests/test_physics_chunks.py's 1e-9."""
+    ref, tw = _twin("python", **MOVING_WATER), _twin("plugin", **MOVING_WATER)
+    assert tw.native and not ref.native
+    chunks = _chunks(10.0, tw.model.opt.timestep)
+    want = _run(ref, chunks, OFFSETS)
+    got = _run(tw, chunks, OFFSETS)
+    assert tw.current_offset == ref.current_offset == (0.0, 0.0)  # OFFSETS ends with none
+    np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-9)
+    # The offset acted: without it the run ends elsewhere.
+    plain = _run(_twin("python", **MOVING_WATER), chunks, None)
+    assert float(np.max(np.abs(plain[-1, 1:3] - want[-1, 1:3]))) > 0.05
+
+
+@pytest.mark.parametrize(
+    ("axis", "vehicle"),
+    [("surge", {}), ("surge", SURGE_HEAVY), ("sway", {})],
+    ids=["surge_paper", "surge_remainder", "sway_paper"],
+)
+@pytest.mark.parametrize("fluid", ["plugin", "python"])
+def test_vehicle_at_rest_follows_a_current_step_as_the_damping_says(
+    fluid: str, axis: str, vehicle: dict
+) -> None:
+    """At rest, heading 0.5 rad, fins off, no disturbance: a current step of 0.15 m/s along the
+    heading (surge) or across it (sway). The water-relative velocity decays as in free coasting,
+    so u(t) = V (1 - exp(-d11 t / m11)) (sway: d22, m22), with m11, m22 the full inertias: the
+    rigid mass, the slides' armature a_iso and the remainder the fluid force applies from the
+    previous step's acceleration. A step has no Froude-Krylov impulse: u starts from 0."""
+    psi0, speed = 0.5, 0.15
+    tw = _twin(
+        fluid,
+        **{"disturbance.enabled": False, "vehicle.initial_state": [0.0, 0.0, psi0, 0.0, 0.0, 0.0]},
+        **vehicle,
+    )
+    v, split = tw.scenario.vehicle, tw.world.split
+    assert tw.current.still
+    heading = psi0 + (math.pi / 2 if axis == "sway" else 0.0)
+    vx, vy = speed * math.cos(heading), speed * math.sin(heading)
+    tw.set_fin_frequencies(0.0, 0.0)
+    tw.set_current_offset(vx, vy)
+    assert tw.current_offset == (vx, vy)
+    assert tw.current(1.0) == (vx, vy, 0.0, 0.0)  # the velocity steps, its derivative does not
+    ts, states = [0.0], [tw.truth()]
+    every = round(0.02 / tw.model.opt.timestep)
+    for _ in range(200):  # 4 s = 3.7 time constants, every 0.02 s
+        tw.advance_steps(every)
+        ts.append(tw.time)
+        states.append(tw.truth())
+    t, x = np.array(ts), np.array(states)
+    assert t[-1] == pytest.approx(4.0)
+    d, m, along, across = (v.d22, v.m22, 4, 3) if axis == "sway" else (v.d11, v.m11, 3, 4)
+    want = speed * (1.0 - np.exp(-d * t / m))
+    assert np.max(np.abs(x[:, along] - want)) <= 0.002 * speed  # Euler's O(dt), as (c)
+    # The mass MuJoCo integrates alone (rigid + armature) would be visibly off where the
+    # remainder is non-zero: the closed form tells them apart.
+    armature_only = speed * (1.0 - np.exp(-d * t / (split.rigid_mass + split.a_iso)))
+    if m - (split.rigid_mass + split.a_iso) > 1.0:
+        assert np.max(np.abs(want - armature_only)) > 5 * 0.002 * speed
+    # The world velocity approaches the current's, along it: within 3.5 % of it after 4 s.
+    c, s = np.cos(x[:, 2]), np.sin(x[:, 2])
+    world = np.c_[c * x[:, 3] - s * x[:, 4], s * x[:, 3] + c * x[:, 4]]
+    np.testing.assert_allclose(world, want[:, None] * [vx / speed, vy / speed], atol=0.002 * speed)
+    assert float(np.hypot(*(world[-1] - [vx, vy]))) < 0.035 * speed
+    if axis == "surge":  # pure surge stays pure surge
+        assert np.max(np.abs(x[:, across])) < 1e-12 and np.max(np.abs(x[:, 5])) < 1e-12
+    else:  # the hull's yaw coupling (arm, mass off the yaw axis) stays small
+        assert np.max(np.abs(x[:, across])) < 1e-4 * speed and np.max(np.abs(x[:, 5])) < 1e-3
+    assert tw.contact_counts == {"obstacles": 0, "walls": 0}
+
+
+@pytest.mark.parametrize("water", ["still", "moving"])
+@pytest.mark.parametrize("fluid", ["plugin", "python"])
+def test_zero_current_offset_is_bit_identical_to_none(fluid: str, water: str) -> None:
+    """Setting the offset to (0, 0), or -0.0, now and then changes nothing, to the bit."""
+    extra = MOVING_WATER if water == "moving" else {}
+    a, b = _twin(fluid, **extra), _twin(fluid, **extra)
+    assert a.current.still == (water == "still")
+    chunks = _chunks(6.0, a.model.opt.timestep, seed=6)
+    zeros = ((0.0, 0.0, 0.0), (2.0, -0.0, 0.0), (4.0, 0.0, -0.0))
+    want = _run(a, chunks, None)
+    got = _run(b, chunks, zeros)
+    np.testing.assert_array_equal(got, want)
+    assert b.current_offset == (0.0, 0.0)
+
+
+@pytest.mark.parametrize("fluid", ["plugin", "python"])
+def test_reset_zeroes_the_current_offset(fluid: str) -> None:
+    tw = _twin(fluid, **MOVING_WATER)
+    chunks = _chunks(3.0, tw.model.opt.timestep, seed=7)
+    fresh = _run(_twin(fluid, **MOVING_WATER), chunks, None)
+    tw.set_current_offset(0.2, -0.1)
+    tw.advance(1.0)
+    assert tw.current_offset == (0.2, -0.1)
+    if fluid == "plugin":
+        adr = native.fluid_state_adr(tw.model, tw.world.fluid_instance)
+        assert list(tw.data.plugin_state[adr + 2 : adr + 4]) == [0.2, -0.1]
+    tw.reset()
+    assert tw.current_offset == (0.0, 0.0) and tw.current.offset == (0.0, 0.0)
+    if fluid == "plugin":
+        assert list(tw.data.plugin_state[adr + 2 : adr + 4]) == [0.0, 0.0]
+    np.testing.assert_array_equal(_run(tw, chunks, None), fresh)
+    for bad in ((math.nan, 0.0), (0.0, math.inf)):
+        with pytest.raises(ValueError, match=r"set_current_offset: .*must be finite"):
+            tw.set_current_offset(*bad)
+    assert tw.current_offset == (0.0, 0.0)

@@ -17,6 +17,8 @@ added mass M_A = diag(a11, a22, a66) is split in two:
 nu_r = nu - nu_c is the velocity relative to the water (uniform current
 nu_c). With no current this is exactly the paper's model: the remainder,
 together with the rigid-body terms, yields C(nu) of PAPER.md section 2.
+A runtime offset (Current.set_offset, Twin.set_current_offset) adds to nu_c
+as a step: to the current's velocity, not to its time derivative.
 MuJoCo's own fluid model stays off so that nothing is counted twice.
 """
 
@@ -70,7 +72,13 @@ class Disturbance:
 
 
 class Current:
-    """Uniform water current in the world frame: v_c(t) = v0 + A sin(2 pi t / T) (m/s)."""
+    """Uniform water current in the world frame: v_c(t) = v0 + A sin(2 pi t / T) + offset (m/s).
+
+    The offset (:meth:`set_offset`, zero at construction) is a runtime step, a "current step /
+    gust" fault: it adds to the velocity, not to the time derivative (no Froude-Krylov impulse).
+    The native plugin holds it in its state (twin.native.set_current_offset) and adds it the same
+    way. ``still`` describes the configured current alone (v0 = A = 0).
+    """
 
     def __init__(self, cfg: CurrentConfig) -> None:
         self._v0 = tuple(cfg.velocity_mps)
@@ -78,18 +86,41 @@ class Current:
         self.period_s = float(cfg.period_s)  # what the native plugin takes (twin.native.fluid_config)
         self._w = 2.0 * math.pi / cfg.period_s
         self.still = all(v == 0.0 for v in (*self._v0, *self._amp))
+        self._offset = (0.0, 0.0)
+        self._offset_on = False
+
+    @property
+    def offset(self) -> tuple[float, float]:
+        """The current offset (vx, vy) (m/s, world frame) added to v_c(t)."""
+        return self._offset
+
+    def set_offset(self, vx: float, vy: float) -> None:
+        """Add (vx, vy) (m/s, world frame) to the current's velocity from now on, replacing any
+        earlier offset; (0, 0) removes it.
+
+        Raises:
+            ValueError: vx or vy is not finite.
+        """
+        vx, vy = float(vx), float(vy)
+        if not (math.isfinite(vx) and math.isfinite(vy)):
+            raise ValueError(f"Current.set_offset: vx = {vx}, vy = {vy}: must be finite")
+        self._offset = (vx, vy)
+        # As fluid.cc: while both are 0 nothing is added, so the velocity is bit-identical to none.
+        self._offset_on = vx != 0.0 or vy != 0.0
 
     def __call__(self, t: float) -> tuple[float, float, float, float]:
         """(vx, vy, ax, ay): current velocity (m/s) and its time derivative (m/s^2), world frame."""
         if self.still:
+            if self._offset_on:  # 0.0 + offset, as fluid.cc (a -0.0 component becomes 0.0)
+                return 0.0 + self._offset[0], 0.0 + self._offset[1], 0.0, 0.0
             return 0.0, 0.0, 0.0, 0.0
         s, c = math.sin(self._w * t), math.cos(self._w * t)
-        return (
-            self._v0[0] + self._amp[0] * s,
-            self._v0[1] + self._amp[1] * s,
-            self._amp[0] * self._w * c,
-            self._amp[1] * self._w * c,
-        )
+        vx = self._v0[0] + self._amp[0] * s
+        vy = self._v0[1] + self._amp[1] * s
+        if self._offset_on:  # a step in the velocity only: the derivative stays the current's
+            vx += self._offset[0]
+            vy += self._offset[1]
+        return vx, vy, self._amp[0] * self._w * c, self._amp[1] * self._w * c
 
 
 @dataclass(frozen=True)

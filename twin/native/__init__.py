@@ -9,7 +9,8 @@ joints inside ``mj_step``.
 
 :func:`load` loads it once per process (after checking that it was built against the running
 MuJoCo); :func:`fluid_config` and :func:`add_fluid_plugin` put a :class:`~twin.fluid.FluidModel`
-into an :class:`mujoco.MjSpec`; :func:`set_body_force` writes the instance's state.
+into an :class:`mujoco.MjSpec`; :func:`set_body_force` and :func:`set_current_offset` write the
+instance's state.
 
 ``ubvms.fluid`` attributes (all strings; numbers space-separated, see ``fluid.cc``):
 
@@ -24,8 +25,12 @@ disturbance      0 or 1; dist_amp, dist_w, dist_phase: 3 numbers each (N, N, N m
 dist_ramp        3 amplitudes of the random sinusoids; dist_rw, dist_rphase: 3 x 24, axis-major
 ===============  ==========================================================================
 
-State (``nstate`` = 2, zeroed by ``mj_resetData``): ``FLUID_STATE_FU`` the body-frame surge
-force f_u (N), ``FLUID_STATE_FR`` the yaw moment f_r (N m) of :meth:`twin.sim.Twin.set_body_force`.
+State (``nstate`` = ``FLUID_NSTATE`` = 4, zeroed by ``mj_resetData``): ``FLUID_STATE_FU`` the
+body-frame surge force f_u (N), ``FLUID_STATE_FR`` the yaw moment f_r (N m) of
+:meth:`twin.sim.Twin.set_body_force`; ``FLUID_STATE_CURRENT_VX``, ``FLUID_STATE_CURRENT_VY`` the
+current offset (vx, vy) (m/s, world frame) of :meth:`twin.sim.Twin.set_current_offset`, added to
+the current's velocity (not to its time derivative: a step), as
+:meth:`twin.fluid.Current.set_offset`.
 
 The body it acts on must be a child of the world, unrotated, with exactly three joints: a slide
 along x, a slide along y, then a hinge about z (``models/ubvms/ubvms.xml``'s ``hull``).
@@ -51,7 +56,10 @@ if TYPE_CHECKING:
 
 __all__ = [
     "FLUID_INSTANCE",
+    "FLUID_NSTATE",
     "FLUID_PLUGIN",
+    "FLUID_STATE_CURRENT_VX",
+    "FLUID_STATE_CURRENT_VY",
     "FLUID_STATE_FR",
     "FLUID_STATE_FU",
     "LIBRARY_ENV",
@@ -64,13 +72,16 @@ __all__ = [
     "load",
     "plugin_slot",
     "set_body_force",
+    "set_current_offset",
 ]
 
 FLUID_PLUGIN = "ubvms.fluid"
 FLUID_INSTANCE = "fluid"  # the instance name add_fluid_plugin and models/ubvms/scene.xml use
 FLUID_STATE_FU = 0  # offsets in the instance's plugin_state
 FLUID_STATE_FR = 1
-FLUID_NSTATE = 2
+FLUID_STATE_CURRENT_VX = 2
+FLUID_STATE_CURRENT_VY = 3
+FLUID_NSTATE = 4  # fluid.cc kNState
 # The attributes fluid.cc declares, in its order.
 FLUID_ATTRIBUTES = (
     "body",
@@ -299,7 +310,9 @@ def fluid_instance(model: mujoco.MjModel, name: str = FLUID_INSTANCE) -> int:
 
 def fluid_state_adr(model: mujoco.MjModel, instance: int | str = FLUID_INSTANCE) -> int:
     """Address of the instance's state in ``data.plugin_state``: f_u at
-    ``adr + FLUID_STATE_FU``, f_r at ``adr + FLUID_STATE_FR``. ``instance``: id or name."""
+    ``adr + FLUID_STATE_FU``, f_r at ``adr + FLUID_STATE_FR``, the current offset at
+    ``adr + FLUID_STATE_CURRENT_VX`` and ``adr + FLUID_STATE_CURRENT_VY``. ``instance``: id or
+    name."""
     i = fluid_instance(model, instance) if isinstance(instance, str) else int(instance)
     return int(model.plugin_stateadr[i])
 
@@ -312,3 +325,14 @@ def set_body_force(
     adr = fluid_state_adr(model, instance)
     data.plugin_state[adr + FLUID_STATE_FU] = f_u
     data.plugin_state[adr + FLUID_STATE_FR] = f_r
+
+
+def set_current_offset(
+    model: mujoco.MjModel, data: mujoco.MjData, instance: int | str, vx: float, vy: float
+) -> None:
+    """Set the current offset (vx, vy) (m/s, world frame) the instance adds to the current's
+    velocity (not to its time derivative: a step); held until changed, ``mj_resetData`` zeroes
+    it. While both are 0 the force is exactly the one without an offset."""
+    adr = fluid_state_adr(model, instance)
+    data.plugin_state[adr + FLUID_STATE_CURRENT_VX] = vx
+    data.plugin_state[adr + FLUID_STATE_CURRENT_VY] = vy

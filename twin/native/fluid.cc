@@ -24,8 +24,14 @@
 //   dist_rw         3 x N random frequencies (rad/s), axis-major (N = 24 in twin/fluid.py);
 //                   required when a dist_ramp entry is non-zero
 //   dist_rphase     3 x N random phases (rad), same layout
-// State (nstate = 2, zeroed on reset): [0] f_u body-frame surge force (N), [1] f_r yaw moment
-// (N m), applied directly (Twin.set_body_force); written from Python via data.plugin_state.
+// State (nstate = 4, zeroed on reset), written from Python via data.plugin_state:
+//   [0] f_u    body-frame surge force (N), applied directly       (Twin.set_body_force)
+//   [1] f_r    yaw moment (N m), applied directly
+//   [2] [3]    current offset (vx, vy), world frame (m/s): added to  (Twin.set_current_offset)
+//              the current's velocity v_c(t), not to its time derivative: a step (a gust) has
+//              no Froude-Krylov impulse, and the added-mass remainder sees the vehicle's own
+//              acceleration. While both are 0 the current is computed as without them (no add),
+//              as twin/fluid.py Current does.
 
 #include <mujoco/mjplugin.h>
 #include <mujoco/mujoco.h>
@@ -43,7 +49,9 @@ namespace {
 constexpr char kPluginName[] = "ubvms.fluid";
 constexpr int kStateFu = 0;
 constexpr int kStateFr = 1;
-constexpr int kNState = 2;
+constexpr int kStateCurrentVx = 2;
+constexpr int kStateCurrentVy = 3;
+constexpr int kNState = 4;
 constexpr double kPi = 3.14159265358979323846;  // the double nearest pi, Python's math.pi
 
 const char* const kAttributes[] = {
@@ -70,16 +78,18 @@ class Fluid {
     const mjtNum* state = d->plugin_state + m->plugin_stateadr[instance];
     mjtNum f[3];
     WorldForce(d->time, d->qpos[qpos_yaw_], d->qvel[dof_x_], d->qvel[dof_y_], d->qvel[dof_yaw_],
-               d->qacc[dof_x_], d->qacc[dof_y_], state[kStateFu], state[kStateFr], f);
+               d->qacc[dof_x_], d->qacc[dof_y_], state[kStateFu], state[kStateFr],
+               state[kStateCurrentVx], state[kStateCurrentVy], f);
     d->qfrc_passive[dof_x_] += f[0];
     d->qfrc_passive[dof_y_] += f[1];
     d->qfrc_passive[dof_yaw_] += f[2];
   }
 
  private:
-  // twin/fluid.py FluidModel.world_force, operation for operation.
+  // twin/fluid.py FluidModel.world_force, operation for operation; (ox, oy) is the current
+  // offset of twin/fluid.py Current.set_offset.
   void WorldForce(mjtNum t, mjtNum psi, mjtNum xd, mjtNum yd, mjtNum r, mjtNum xdd, mjtNum ydd,
-                  mjtNum f_u, mjtNum f_r, mjtNum out[3]) const {
+                  mjtNum f_u, mjtNum f_r, mjtNum ox, mjtNum oy, mjtNum out[3]) const {
     const mjtNum c = std::cos(psi), s = std::sin(psi);
     mjtNum vcx = 0, vcy = 0, acx = 0, acy = 0;
     if (!still_) {
@@ -88,6 +98,10 @@ class Fluid {
       vcy = v0_[1] + camp_[1] * sw;
       acx = camp_[0] * cw_ * cwt;
       acy = camp_[1] * cw_ * cwt;
+    }
+    if (ox != 0 || oy != 0) {  // a step in the velocity only: acx, acy stay the current's
+      vcx += ox;
+      vcy += oy;
     }
     const mjtNum dx = xd - vcx, dy = yd - vcy;
     const mjtNum ur = c * dx + s * dy;
