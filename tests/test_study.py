@@ -255,6 +255,11 @@ def test_the_shipped_studies_load_with_their_sizes() -> None:
     names = {p.stem for p in STUDIES}
     assert {"table2", "scan_period", "sensor_realism", "eso_ablation"} <= names
     sizes = {p.stem: load_study(p) for p in STUDIES}
+    # Only the fault study (written with cases) has cases: the others' study.json pins are what
+    # they were before cases existed.
+    assert not any("cases" in s.identity() or s.cases for name, s in sizes.items() if name != "faults")
+    faults = sizes["faults"]
+    assert len(faults.cases) == 30 and len(faults.runs()) == 30 * 20 and min(faults.seeds) >= 1000
     t2 = sizes["table2"]
     assert len(t2.runs()) == 3 * 2 * 50 and min(t2.seeds) >= 1000
     assert len(t2.references) == 6
@@ -308,6 +313,7 @@ BAD_STUDIES = [
     ),
     (HEAD + '[report]\nx = "controller.k"\n', "report.x"),
     (HEAD + "[surprise]\n", "unknown key"),
+    (HEAD + '[[case]]\nlabel = "typo"\ncontroller.bogus = 1\n', "with case=typo: "),
 ]
 
 
@@ -465,3 +471,202 @@ def test_record_keeps_one_recording_per_run(tmp_path: Path) -> None:
         if str(c.entity_path).lstrip("/") == "world/vehicle" and not c.is_static
     )  # fmt: skip
     assert n_rows == 16 and poses == n_rows  # t = 0, 0.2, ..., 3.0 s
+
+
+# Cases: one-at-a-time variants (x the grid). TINY's fixed keys, a grid of one key and three
+# cases: a baseline with no keys, one with a dotted key, one with a nested table.
+CASES = f"""
+[study]
+name = "cases"
+scenarios = ["{SCENARIO}"]
+seeds = [1000, 1001]
+
+[fixed]
+sensors.camera.mode = "ideal"
+
+[[case]]
+label = "baseline"
+
+[[case]]
+label = "short"
+scenario.duration_s = 4.0
+
+[[case]]
+label = "slow_scan-4.0"
+[case.sensors.sonar]
+scan_period_s = 4.0
+
+[grid]
+controller.use_prior = [true, false]
+"""
+
+
+def test_cases_times_the_grid_give_the_run_ids_and_overrides(tmp_path: Path) -> None:
+    from twin.study import results_columns
+
+    study = load_study(_write(tmp_path / "cases.toml", CASES))
+    assert study.cell_keys == ["case", "controller.use_prior"]
+    assert [dict(c) for c in study.cells()] == [
+        {"case": case, "controller.use_prior": prior}
+        for case in ("baseline", "short", "slow_scan-4.0")
+        for prior in (True, False)
+    ]  # cases outer
+    ids = [rid for rid, *_ in study.runs()]
+    assert ids == [
+        f"paper_curve_1obs.case={case}.use_prior={prior}.seed{seed}"
+        for case in ("baseline", "short", "slow_scan-4.0")
+        for prior in ("true", "false")
+        for seed in (1000, 1001)
+    ]
+    jobs = {j.run_id: j for j in study.jobs()}
+    camera = ("sensors.camera.mode", '"ideal"')
+    # fixed, then the case's keys, then the grid cell.
+    assert jobs["paper_curve_1obs.case=baseline.use_prior=true.seed1000"].overrides == (
+        camera, ("controller.use_prior", True),
+    )  # fmt: skip
+    assert jobs["paper_curve_1obs.case=short.use_prior=false.seed1001"].overrides == (
+        camera, ("scenario.duration_s", 4.0), ("controller.use_prior", False),
+    )  # fmt: skip
+    assert jobs["paper_curve_1obs.case=slow_scan-4.0.use_prior=true.seed1000"].overrides == (
+        camera, ("sensors.sonar.scan_period_s", 4.0), ("controller.use_prior", True),
+    )  # fmt: skip
+    ident = study.identity()
+    assert ident["cases"] == [
+        ["baseline", []], ["short", [["scenario.duration_s", 4.0]]],
+        ["slow_scan-4.0", [["sensors.sonar.scan_period_s", 4.0]]],
+    ]  # fmt: skip
+    assert json.loads(json.dumps(ident)) == ident  # what study.json pins
+    # The case is a column after the seed; its keys are not columns (the label says them).
+    assert results_columns(study, []) == ["run_id", "scenario", "seed", "case", "controller.use_prior",
+                                          "status", "error"]  # fmt: skip
+    # No grid: the run id is the case alone; cases count against the cell bound.
+    text = CASES.replace("[grid]\ncontroller.use_prior = [true, false]\n", "")
+    alone = load_study(_write(tmp_path / "alone.toml", text), seeds=1)
+    assert [rid for rid, *_ in alone.runs()] == [
+        "paper_curve_1obs.case=baseline.seed1000", "paper_curve_1obs.case=short.seed1000",
+        "paper_curve_1obs.case=slow_scan-4.0.seed1000",
+    ]  # fmt: skip
+
+
+def test_a_study_without_cases_keeps_its_identity() -> None:
+    """Output directories are pinned by identity(): a study with no [[case]] has no "cases"
+    entry (the shipped results keep no study.json to compare with; every shipped study is
+    checked in the test above), and its run ids and results.csv columns are those of its
+    shipped results."""
+    from twin.study import results_columns
+
+    t2 = load_study(ROOT / "scenarios" / "studies" / "table2.toml")
+    ident = t2.identity()
+    assert list(ident) == ["format", "name", "scenarios", "fixed", "grid"] and "cases" not in ident
+    assert t2.cases == () and t2.cell_keys == t2.grid_keys
+    shipped = ROOT / "scenarios" / "studies" / "results" / "table2" / "results.csv"
+    assert [r["run_id"] for r in read_results(shipped)] == [rid for rid, *_ in t2.runs()]
+    header = next(csv.reader(open(shipped, encoding="utf-8")))
+    assert results_columns(t2, [])[:6] == header[:6] == [
+        "run_id", "scenario", "seed", "controller.use_prior", "status", "error",
+    ]  # fmt: skip
+
+
+CASE_HEAD = f'[study]\nname = "x"\nscenarios = ["{SCENARIO}"]\nseeds = 1\n'
+BAD_CASES = [
+    ("case = 1\n" + CASE_HEAD, "case = 1: must be an array of tables [[case]]"),
+    (CASE_HEAD + "[[case]]\ncontroller.use_prior = true\n", "case.0.label = None: every case needs a label"),
+    (CASE_HEAD + '[[case]]\nlabel = "a/b"\n', "case.0.label = 'a/b': every case needs a label"),
+    (CASE_HEAD + '[[case]]\nlabel = "a"\n[[case]]\nlabel = "a"\n',
+     "case.1.label = 'a': labels must be unique; case.0 has it too"),
+    (CASE_HEAD + '[fixed]\nscenario.duration_s = 4.0\n[[case]]\nlabel = "a"\nscenario.duration_s = 2.0\n',
+     "case.0.scenario.duration_s = 2.0: is also in [fixed]"),
+    (CASE_HEAD + '[[case]]\nlabel = "a"\n[[case]]\nlabel = "b"\ncontroller.use_prior = true\n'
+     "[grid]\ncontroller.use_prior = [true, false]\n",
+     "case.1.controller.use_prior = True: is also a grid key"),
+    (CASE_HEAD + '[[case]]\nlabel = "ok"\n[[case]]\nlabel = "typo"\ncontroller.bogus = 1\n',
+     "paper_curve_1obs.toml with case=typo: "),
+    (CASE_HEAD + '[[case]]\nlabel = "a"\n[[reference]]\nscenario = "paper_curve_1obs"\n'
+     'where = { case = "b" }\n', "reference.0.where.case = 'b': must be a case label: a"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("text", "needle"), BAD_CASES)
+def test_bad_cases_fail_with_one_line(tmp_path: Path, text: str, needle: str) -> None:
+    with pytest.raises(ScenarioError) as info:
+        load_study(_write(tmp_path / "bad.toml", text))
+    msg = str(info.value)
+    assert "\n" not in msg and msg.startswith(str(tmp_path / "bad.toml")) and needle in msg, msg
+    if "typo" in needle:  # the scenario's own message names the key and the value
+        assert "controller.bogus = 1" in msg
+
+
+def test_a_study_with_cases_runs_each_case_as_its_own_scenario(tmp_path: Path) -> None:
+    """Two cases, one seed, 2 s and 1 s runs: results.csv and cells.csv have the case column,
+    the cases really ran different scenarios, and the report and its figures group by case."""
+    import dataclasses
+
+    from twin.study_report import write_report
+
+    text = f"""
+[study]
+name = "two_cases"
+scenarios = ["{SCENARIO}"]
+seeds = [1000]
+
+[fixed]
+sensors.camera.mode = "ideal"
+sensors.sonar.mode = "ideal"
+
+[[case]]
+label = "long"
+scenario.duration_s = 2.0
+
+[[case]]
+label = "short"
+scenario.duration_s = 1.0
+
+[grid]
+sensors.sonar.scan_period_s = [1.0]
+
+[report]
+x = "sensors.sonar.scan_period_s"
+
+[[reference]]
+scenario = "paper_curve_1obs"
+where = {{ case = "short" }}
+travelled_m = 0.5
+"""
+    study = load_study(_write(tmp_path / "two.toml", text))
+    out = tmp_path / "out"
+    outcome = run_study(study, out, workers=1)
+    assert (outcome.total, outcome.ran, outcome.failed) == (2, 2, 0)
+    rows = read_results(out / "results.csv")
+    header = next(csv.reader(open(out / "results.csv", encoding="utf-8")))
+    assert header[:7] == [
+        "run_id",
+        "scenario",
+        "seed",
+        "case",
+        "sensors.sonar.scan_period_s",
+        "status",
+        "error",
+    ]
+    assert "scenario.duration_s" not in header
+    by = {r["case"]: r for r in rows}
+    assert by["long"]["run_id"] == "paper_curve_1obs.case=long.scan_period_s=1.seed1000"
+    assert float(by["long"]["sim_s"]) == pytest.approx(2.0, abs=0.01)
+    assert float(by["short"]["sim_s"]) == pytest.approx(1.0, abs=0.01)
+    assert float(by["short"]["travelled_m"]) < float(by["long"]["travelled_m"])
+    cells = list(csv.DictReader(open(out / "cells.csv", encoding="utf-8")))
+    assert [(c["case"], c["runs"]) for c in cells] == [("long", "1"), ("short", "1")]
+    assert list(cells[0])[:3] == ["scenario", "case", "sensors.sonar.scan_period_s"]
+    report = (out / "report.md").read_text()
+    assert "Cases: `long`: `scenario.duration_s = 2.0`; `short`: `scenario.duration_s = 1.0`." in report
+    assert "| paper_curve_1obs | long | 1.0 | 1 |" in report
+    # The reference row found its cell by the case alone (our travelled distance, not n/a).
+    (ref_line,) = [
+        line for line in report.splitlines() if line.startswith("| paper_curve_1obs | case=short |")
+    ]
+    assert ref_line.rstrip(" |").endswith(f"{float(by['short']['travelled_m']):.2f}")
+    for png in ("success.png", "clearance.png"):  # curves against x, one per case
+        assert (out / "figures" / png).stat().st_size > 10_000
+    # Without an x axis: one bar per cell, labelled with its case.
+    (out / "figures" / "success.png").unlink()
+    write_report(dataclasses.replace(study, x_key=None), out, rows)
+    assert (out / "figures" / "success.png").stat().st_size > 10_000

@@ -1,4 +1,4 @@
-"""Studies: base scenarios x a grid of overrides x seeds, run in parallel, resumable.
+"""Studies: base scenarios x cases x a grid of overrides x seeds, run in parallel, resumable.
 
     twin study STUDY.toml [--out DIR] [--workers N] [--seeds N] [--ray [ADDRESS]] [--record]
 
@@ -14,6 +14,13 @@ A study file (TOML)::
     [fixed]                                     # overrides applied to every run
     sensors.camera.mode = "ideal"
 
+    [[case]]                                    # optional: variants each run alone, x the grid
+    label = "baseline"                          # required, unique: letters, digits, . _ - (<= 40)
+
+    [[case]]                                    # any scenario keys, as in [fixed] (none: a baseline)
+    label = "camera_drop_0.2"
+    faults.camera.drop_probability = 0.2
+
     [grid]                                      # their product; any scenario key
     controller.use_prior = [true, false]
 
@@ -28,7 +35,13 @@ A study file (TOML)::
     clearance_m = 0.31
     travelled_m = 11.40
 
-One job is one (scenario, grid cell, seed). The same function (:func:`run_job`) runs each
+The cells are the cases x the grid's product (cases outer; without ``[[case]]``, the grid's
+product alone). A run's overrides are [fixed], then its case's keys, then its grid cell; a key
+is in at most one of the three. A case is named by its label: the ``case`` column of
+results.csv and cells.csv and the run id ``<scenario>.case=<label>[.<grid slug>].seed<N>``;
+``[[reference]] where`` may name ``case = "<label>"``.
+
+One job is one (scenario, cell, seed). The same function (:func:`run_job`) runs each
 job in a local process pool or on a Ray cluster; it returns the run's outputs and the
 driver writes them, so a cluster needs no shared file system. Each finished run is written
 atomically to ``DIR/runs/<run id>/`` (``summary.json`` last: its presence marks the run as
@@ -74,27 +87,37 @@ from twin.scenario import (
 DEFAULT_FIRST_SEED = 1000
 # Summary fields that measure the machine, not the method: they differ between two runs of
 # the same job and are left out when results are compared.
-TIMING_COLUMNS = ("wall_s", "realtime_factor", "nmpc_ms.median", "nmpc_ms.p95", "nmpc_ms.max")
+TIMING_COLUMNS = (
+    "wall_s",
+    "realtime_factor",
+    "nmpc_ms.median",
+    "nmpc_ms.p95",
+    "nmpc_ms.max",
+    "nmpc_overruns",
+)
 STUDY_FORMAT = 1
 _REF_FIELDS = ("success_rate", "clearance_m", "travelled_m")  # what the reference table shows
 _REF_RANGES = {"success_rate": (0.0, 1.0), "clearance_m": (-100.0, 100.0), "travelled_m": (0.0, 10_000.0)}
 MAX_SEEDS = 100_000  # seeds in one study
-MAX_CELLS = 10_000  # scenarios x grid cells: every one is loaded and checked before any run
+MAX_CELLS = 10_000  # scenarios x cases x grid cells: every one is loaded and checked before any run
 MAX_RUNS = 1_000_000
 STUDY_OUTPUTS = ("study.json", "results.csv", "cells.csv", "report.md")
+RECORDING_TASKS_PER_WORKER = 20  # recorded runs a local worker process does before it is renewed
+CASE_KEY = "case"  # the column (results.csv, cells.csv) and the cell entry naming a [[case]]
+CASE_LABEL = re.compile(r"[A-Za-z0-9._-]{1,40}")
 
 
 # ------------------------------------------------------------------------------------ the file
 @dataclass(frozen=True)
 class Job:
-    """One run of a study: a base scenario, a grid cell and a seed."""
+    """One run of a study: a base scenario, a cell (a case and a grid cell) and a seed."""
 
     run_id: str
     scenario_file: str  # absolute path, for messages
     scenario_text: str  # the file's TOML, read when the jobs are made: workers need no copy
     scenario: str  # the scenario's name (after the fixed overrides)
-    cell: tuple[tuple[str, Any], ...]  # (grid key, value) in the grid's order
-    overrides: tuple[tuple[str, Any], ...]  # fixed + cell, as load_scenario takes them
+    cell: tuple[tuple[str, Any], ...]  # ("case", label) if cases, then (grid key, value) in order
+    overrides: tuple[tuple[str, Any], ...]  # fixed + case + grid cell, as load_scenario takes them
     seed: int
     record: bool = False
 
@@ -125,17 +148,38 @@ class Study:
     references: tuple[Reference, ...] = ()
     hashes: tuple[str, ...] = field(default=(), compare=False)
     scenario_refs: tuple[str, ...] = ()  # the scenarios as the study file names them
+    # [[case]]: (label, ((key, value), ...)) in file order; () for a study without cases
+    cases: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
 
     @property
     def grid_keys(self) -> list[str]:
         return [k for k, _ in self.grid]
 
+    @property
+    def cell_keys(self) -> list[str]:
+        """What tells the cells apart: ``case`` (with cases), then the grid keys."""
+        return ([CASE_KEY] if self.cases else []) + self.grid_keys
+
+    def overrides(self, cell: Sequence[tuple[str, Any]]) -> tuple[tuple[str, Any], ...]:
+        """A cell's overrides as load_scenario takes them: [fixed], then the cell's case's keys,
+        then its grid values."""
+        case: tuple[tuple[str, Any], ...] = ()
+        grid = tuple(cell)
+        if self.cases:
+            (_, label), *rest = cell
+            case, grid = dict(self.cases)[label], tuple(rest)
+        return tuple((k, _as_override(v)) for k, v in (*self.fixed, *case, *grid))
+
     def cells(self) -> list[tuple[tuple[str, Any], ...]]:
-        """The grid's product, in file order (one empty cell for no grid)."""
+        """The cases x the grid's product, in file order, cases outer (one empty cell for no
+        cases and no grid). A cell of a study with cases starts with ``("case", label)``."""
         keys = self.grid_keys
-        return [
+        grid = [
             tuple(zip(keys, combo, strict=True)) for combo in itertools.product(*(v for _, v in self.grid))
         ]
+        if not self.cases:
+            return grid
+        return [((CASE_KEY, label), *g) for label, _ in self.cases for g in grid]
 
     def runs(self) -> list[tuple[str, str, tuple[tuple[str, Any], ...], int]]:
         """Every run as (run id, scenario name, cell, seed): scenarios x cells x seeds."""
@@ -143,7 +187,10 @@ class Study:
         short = _short_keys(self.grid_keys)
         for name in self.scenario_names:
             for cell in self.cells():
-                slug = ".".join(f"{short[k]}={_slug(v)}" for k, v in cell)
+                # A case's label is a slug already (and kept verbatim, so two labels never meet).
+                slug = ".".join(
+                    f"{CASE_KEY}={v}" if k == CASE_KEY else f"{short[k]}={_slug(v)}" for k, v in cell
+                )
                 out += [(_run_id(name, slug, seed), name, cell, seed) for seed in self.seeds]
         return out
 
@@ -162,7 +209,7 @@ class Study:
                 *texts[name],
                 name,
                 cell,
-                tuple((k, _as_override(v)) for k, v in (*self.fixed, *cell)),
+                self.overrides(cell),
                 seed,
                 record,
             )
@@ -170,8 +217,9 @@ class Study:
         ]
 
     def identity(self) -> dict:
-        """What pins a study's output directory: everything but the seed count."""
-        return {
+        """What pins a study's output directory: everything but the seed count. A study without
+        cases has no "cases" entry (its pin is what it was before cases existed)."""
+        out = {
             "format": STUDY_FORMAT,
             "name": self.name,
             # As the study file names them (relative to it) and their contents: a project moved
@@ -182,6 +230,9 @@ class Study:
             "fixed": [[k, v] for k, v in self.fixed],
             "grid": [[k, list(v)] for k, v in self.grid],
         }
+        if self.cases:
+            out["cases"] = [[label, [[k, v] for k, v in keys]] for label, keys in self.cases]
+        return out
 
 
 def _flatten(table: dict, prefix: str = "") -> dict[str, Any]:
@@ -286,7 +337,7 @@ def load_study(path: str | Path, seeds: int | None = None) -> Study:
         raise ScenarioError(f"--seeds {seeds}: must be an integer in [1, {MAX_SEEDS}]")
     text = read_input_file(path, "study")
     raw = toml_loads(text, src)
-    _check_keys(src, raw, "", ("study", "fixed", "grid", "report", "reference"))
+    _check_keys(src, raw, "", ("study", "fixed", "grid", "case", "report", "reference"))
     study = raw.get("study")
     if not isinstance(study, dict):
         raise _fail(src, "study", study, "a [study] table with name, scenarios and seeds is required")
@@ -321,13 +372,14 @@ def load_study(path: str | Path, seeds: int | None = None) -> Study:
             raise _fail(src, f"grid.{k}", values, "values must be distinct")
         if k in fixed:
             raise _fail(src, f"grid.{k}", values, "is also in [fixed]; a key is either fixed or a grid axis")
-    cells = math.prod(len(v) for v in grid.values()) * len(files)
+    cases = _cases(src, raw.get("case", []), fixed, grid)
+    cells = math.prod(len(v) for v in grid.values()) * len(files) * max(1, len(cases))
     if cells > MAX_CELLS:
         raise _fail(
             src,
             "grid",
             f"[{cells} cells]",
-            f"at most {MAX_CELLS:,} cells (scenarios x grid values); split the study",
+            f"at most {MAX_CELLS:,} cells (scenarios x cases x grid values); split the study",
         )
     if cells * len(seed_list) > MAX_RUNS:
         raise _fail(
@@ -365,16 +417,20 @@ def load_study(path: str | Path, seeds: int | None = None) -> Study:
         except ScenarioError as exc:
             raise ScenarioError(f"{src}: study.scenarios: {exc}") from None
         hashes.append(hashlib.sha256(p.read_bytes()).hexdigest())
-        cells = itertools.product(*grid.values()) if grid else [()]
         sc_name = None
-        for combo in cells:
-            ov = {k: _as_override(v) for k, v in (*fixed.items(), *zip(grid, combo, strict=True))}
-            try:
-                sc = load_scenario(p, ov)
-            except ScenarioError as exc:
-                what = ", ".join(f"{k}={json.dumps(v)}" for k, v in zip(grid, combo, strict=True))
-                raise ScenarioError(f"{src}: {f}{' with ' + what if what else ''}: {exc}") from None
-            sc_name = sc.scenario.name
+        for label, case_keys in cases.items() if cases else [(None, {})]:
+            for combo in itertools.product(*grid.values()) if grid else [()]:
+                pairs = (*fixed.items(), *case_keys.items(), *zip(grid, combo, strict=True))
+                ov = {k: _as_override(v) for k, v in pairs}
+                try:
+                    sc = load_scenario(p, ov)
+                except ScenarioError as exc:
+                    what = ", ".join(
+                        ([f"{CASE_KEY}={label}"] if label is not None else [])
+                        + [f"{k}={json.dumps(v)}" for k, v in zip(grid, combo, strict=True)]
+                    )
+                    raise ScenarioError(f"{src}: {f}{' with ' + what if what else ''}: {exc}") from None
+                sc_name = sc.scenario.name
         if sc_name in names:
             raise _fail(
                 src, "study.scenarios", f, f"two scenarios are named {sc_name!r}; names must be unique"
@@ -395,8 +451,17 @@ def load_study(path: str | Path, seeds: int | None = None) -> Study:
         if where is None:
             raise _fail(src, f"{key}.where", r.get("where"), "must be a table of grid keys and values")
         for k, v in where.items():
-            if k not in grid or v not in grid[k]:
-                raise _fail(src, f"{key}.where.{k}", v, "must be a grid key and one of its values")
+            if k == CASE_KEY and cases:
+                if not isinstance(v, str) or v not in cases:
+                    raise _fail(src, f"{key}.where.{k}", v, "must be a case label: " + ", ".join(cases))
+            elif k not in grid or v not in grid[k]:
+                raise _fail(
+                    src,
+                    f"{key}.where.{k}",
+                    v,
+                    "must be a grid key and one of its values"
+                    + (" (or case = a case label)" if cases else ""),
+                )
         values = {}
         for k in _REF_FIELDS:
             if k in r:
@@ -421,7 +486,43 @@ def load_study(path: str | Path, seeds: int | None = None) -> Study:
         references=tuple(refs),
         hashes=tuple(hashes),
         scenario_refs=tuple(files),
+        cases=tuple((label, tuple(keys.items())) for label, keys in cases.items()),
     )
+
+
+def _cases(
+    src: str, cases_raw: Any, fixed: dict[str, Any], grid: dict[str, Any]
+) -> dict[str, dict[str, Any]]:
+    """``[[case]]``: label -> its scenario keys (flattened), in file order. Each case needs a
+    unique label; a key is in [fixed], in a case or in the grid, never two of them. The keys
+    themselves are checked when every cell's scenario is loaded."""
+    if not isinstance(cases_raw, list) or not all(isinstance(c, dict) for c in cases_raw):
+        raise _fail(src, CASE_KEY, cases_raw, "must be an array of tables [[case]], each with a label")
+    cases: dict[str, dict[str, Any]] = {}
+    where: dict[str, int] = {}
+    for i, c in enumerate(cases_raw):
+        key = f"{CASE_KEY}.{i}"
+        label = c.get("label")
+        if not isinstance(label, str) or not CASE_LABEL.fullmatch(label):
+            raise _fail(
+                src,
+                f"{key}.label",
+                label,
+                "every case needs a label of letters, digits, '.', '_' or '-' (at most 40)",
+            )
+        if label in cases:
+            raise _fail(src, f"{key}.label", label, f"labels must be unique; case.{where[label]} has it too")
+        keys = _flatten({k: v for k, v in c.items() if k != "label"})
+        for k, v in keys.items():
+            if k in fixed:
+                raise _fail(src, f"{key}.{k}", v, "is also in [fixed]; a key is either fixed or set by cases")
+            if k in grid:
+                raise _fail(
+                    src, f"{key}.{k}", v, "is also a grid key; a key is either set by cases or a grid axis"
+                )
+        cases[label] = keys
+        where[label] = i
+    return cases
 
 
 # ------------------------------------------------------------------------------------ one run
@@ -547,7 +648,12 @@ def _local(jobs: list[Job], workers: int, on_result: Callable[[dict], None]) -> 
 
     # spawn: a fork after rendering hangs the child's renderer (FACTS.md).
     ctx = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_watch_parent)
+    # rerun-sdk keeps each recording's blueprint stream for the life of the process (about 1.5 MB
+    # a recorded run, bench/bench_memory.py --record): workers that record are renewed.
+    renew = RECORDING_TASKS_PER_WORKER if any(j.record for j in jobs) else None
+    pool = ProcessPoolExecutor(
+        max_workers=workers, mp_context=ctx, initializer=_watch_parent, max_tasks_per_child=renew
+    )
     try:
         pending = {pool.submit(run_job, j) for j in jobs}
         while pending:
@@ -647,7 +753,9 @@ def _ray(jobs: list[Job], address: str | None, workers: int, on_result: Callable
             raise ScenarioError(f"--ray {address}: cannot connect to a Ray cluster: {exc}") from None
     lost = 0
     try:
-        remote = ray.remote(num_cpus=1, max_retries=2)(run_job)
+        # Workers that record are renewed, as in the local pool (0: never).
+        renew = RECORDING_TASKS_PER_WORKER if any(j.record for j in jobs) else 0
+        remote = ray.remote(num_cpus=1, max_retries=2, max_calls=renew)(run_job)
         pending = [remote.remote(j) for j in jobs]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
@@ -785,7 +893,7 @@ def collect_rows(study: Study, out: Path) -> list[dict[str, Any]]:
     for run_id, name, cell, seed in study.runs():
         d = out / "runs" / run_id
         row: dict[str, Any] = {"run_id": run_id, "scenario": name, "seed": seed}
-        row.update(dict(cell))
+        row.update(dict(cell))  # the case's label (with cases), then the grid's values
         if (d / "summary.json").is_file():
             summary = json.loads((d / "summary.json").read_text(encoding="utf-8"))
             # A run whose physics diverged is a finished run (never a success), marked as such.
@@ -807,7 +915,7 @@ def collect_rows(study: Study, out: Path) -> list[dict[str, Any]]:
 
 
 def results_columns(study: Study, rows: list[dict[str, Any]]) -> list[str]:
-    cols = ["run_id", "scenario", "seed", *study.grid_keys, "status", "error"]
+    cols = ["run_id", "scenario", "seed", *study.cell_keys, "status", "error"]
     seen = set(cols)
     for r in rows:
         for k in r:

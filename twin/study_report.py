@@ -1,4 +1,4 @@
-"""A study's report: per grid cell statistics with 95 % Wilson intervals, a comparison with
+"""A study's report: per cell (case and grid values) statistics with 95 % Wilson intervals, a comparison with
 published figures, and matplotlib figures (``DIR/report.md``, ``DIR/cells.csv``,
 ``DIR/figures/*.png``). Everything here is computed from the rows of ``results.csv``."""
 
@@ -97,8 +97,9 @@ STAT_COLUMNS = (
 
 
 def group_cells(study: Study, rows: list[dict[str, Any]]) -> list[tuple[str, tuple, list[dict]]]:
-    """Rows grouped into (scenario, cell, rows), in the study's order (empty cells are left out)."""
-    keys = study.grid_keys
+    """Rows grouped into (scenario, cell, rows), in the study's order (empty cells are left out).
+    A cell is told apart by its case's label (a study with cases) and its grid values."""
+    keys = study.cell_keys
     out = []
     for name in study.scenario_names:
         for cell in study.cells():
@@ -135,7 +136,7 @@ def write_report(study: Study, out: Path, rows: list[dict[str, Any]]) -> None:
     """Write ``report.md``, ``cells.csv`` and the figures from the results rows."""
     groups = group_cells(study, rows)
     stats = [(name, cell, cell_stats(members)) for name, cell, members in groups]
-    keys = study.grid_keys
+    keys = study.cell_keys  # "case" first with cases: its label stands for the case's keys
 
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -164,6 +165,16 @@ def write_report(study: Study, out: Path, rows: list[dict[str, Any]]) -> None:
     ]
     if study.fixed:
         lines += ["Fixed: " + ", ".join(f"`{k} = {cell_text(v)}`" for k, v in study.fixed) + ".", ""]
+    if study.cases:
+        lines += [
+            "Cases: "
+            + "; ".join(
+                f"`{label}`: " + (", ".join(f"`{k} = {_shown(v)}`" for k, v in keys) or "no change")
+                for label, keys in study.cases
+            )
+            + ".",
+            "",
+        ]
     lines += [
         "Success: the goal reached with no safety violation; the interval is the 95 % Wilson score "
         "interval. Clearance: the run's minimum of centre distance minus both radii (m); mean, "
@@ -321,8 +332,8 @@ def _seed_text(seeds: tuple[int, ...]) -> str:
 
 
 def _figures(study: Study, out: Path, stats: list[tuple[str, tuple, dict]]) -> list[Path]:
-    """success.png and clearance.png: against the ``[report] x`` key, one curve per scenario and
-    other grid values; without it, one bar per cell."""
+    """success.png and clearance.png: against the ``[report] x`` key, one curve per scenario,
+    case and other grid values; without it, one bar per cell."""
     if not stats:
         return []
     from matplotlib.figure import Figure
