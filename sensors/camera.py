@@ -30,6 +30,13 @@ The context's offscreen buffer is the image's own size, the scene skips sites, a
 its grey image and its noise live in preallocated buffers. The detector drops candidate
 contours that are too short or too long to be the marker (``_CONTOUR_SIDES``).
 
+Occlusion (a fault). ``occlusion_fraction`` > 0 lays a strip of uniform grey over the marker's
+stern part, as a cable or the manipulator lying across it: that fraction of the black square's
+side from its stern edge, across the square's width, at the square's true place in the frame
+(``occluder_px``). It is painted on the rendered grey image before blur and noise (it is part of
+the scene the optics and the sensor see), in both the tracking window and the full frame. 0 (the
+default) is the camera without the fault: no extra work, the same random draws, the same poses.
+
 Measurements are stamped with their capture time and delivered ``latency_s`` later; a frame
 in which the marker is not found is delivered as a miss (pose None): the ESO coasts.
 """
@@ -53,6 +60,15 @@ MARKER_SIZE_M = 0.4  # black square, border included (models/ubvms/ubvms.xml)
 MARKER_CELLS = 6  # 4 x 4 bits + a one-cell border
 MARKER_SITE = "ubvms/marker"
 CAMERA_NAME = "overhead"
+# The occluder's grey level (8-bit): a cable or the arm over the marker seen as what lies around
+# it, the pool floor or the hull. Rendered grey of the floor tiles 166 / 179 (the checker's two
+# colours, both pools), of the orange hull beside the plate 125-217 (the spot light): 170, about
+# the floor's mean. A constant, not a sample of the frame: no extra work, the same value in the
+# window and the full frame. Against the marker's black (8) and white (255) it is neither: over
+# the black border it is a gap in it, which the detector needs whole. (A near-black occluder, 40,
+# merges with the border instead: measured the same poses to the bit up to 0.2 of the side, lost
+# from 0.3.)
+OCCLUDER_GREY = 170
 # Geoms MuJoCo draws from its built-in tessellated meshes (vis.quality numslices x numstacks).
 _ROUND_GEOMS = frozenset(
     int(t)
@@ -259,6 +275,32 @@ class _View:
         self.close()
 
 
+def _paint_convex(img: np.ndarray, corners: np.ndarray, value: int) -> None:
+    """Paint ``value`` on the pixels of ``img`` whose centres lie inside the convex polygon
+    ``corners`` (n, 2; OpenCV pixel coordinates), as MuJoCo's renderer draws (no multisampling:
+    pool.xml).
+
+    Not cv2.fillConvexPoly: it paints every pixel its outline passes through as well, about half
+    a pixel all round; on a strip 1.4 px deep (5 % of the side) that is 60-85 % more pixels than
+    the strip's area, and inset by half a pixel still a quarter too few at 45 degrees.
+    """
+    rows_n, cols_n = img.shape
+    c0, r0 = np.maximum(np.floor(corners.min(axis=0)).astype(int), 0)
+    c1, r1 = np.minimum(np.ceil(corners.max(axis=0)).astype(int) + 1, (cols_n, rows_n))
+    if c0 >= c1 or r0 >= r1:
+        return
+    cols = np.arange(c0, c1, dtype=float)[None, :]
+    rows = np.arange(r0, r1, dtype=float)[:, None]
+    inside = np.ones((r1 - r0, c1 - c0), dtype=bool)
+    centre = corners.mean(axis=0)
+    for a, b in zip(corners, np.roll(corners, -1, axis=0), strict=True):
+        nx, ny = b[1] - a[1], a[0] - b[0]  # a normal of the edge a -> b
+        if nx * (centre[0] - a[0]) + ny * (centre[1] - a[1]) > 0.0:
+            nx, ny = -nx, -ny  # outward
+        inside &= (cols - a[0]) * nx + (rows - a[1]) * ny < 0.0
+    img[r0:r1, c0:c1][inside] = value
+
+
 def marker_pattern(marker_id: int = MARKER_ID) -> np.ndarray:
     """The marker's cells as OpenCV draws them: (6, 6) bool, True = black, row 0 = top."""
     d = cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY)
@@ -306,6 +348,7 @@ class OverheadCamera:
                 f"{vis.offwidth} x {vis.offheight}"
             )
         self._cam_id = cam_id
+        self._site_id = site_id
         # Calibration from the model: a pinhole with square pixels; MuJoCo's frustum spans the
         # image edges, so the optical axis is at (w/2, h/2) in edge coordinates, i.e. at
         # (w/2 - 1/2, h/2 - 1/2) in OpenCV's pixel-centre coordinates.
@@ -337,6 +380,21 @@ class OverheadCamera:
         self.detections = 0
         self.misses = 0
         self.full_frames = 0
+        self.occluded_frames = 0  # frames captured with occlusion_fraction > 0
+        self.occlusion_fraction = 0.0
+
+    @property
+    def occlusion_fraction(self) -> float:
+        """The fraction [0, 1] of the marker's side hidden from its stern edge (set by the harness
+        before a capture); 0 = no occlusion."""
+        return self._occlusion_fraction
+
+    @occlusion_fraction.setter
+    def occlusion_fraction(self, value: float) -> None:
+        value = float(value)
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"occlusion_fraction = {value}: allowed 0 to 1")
+        self._occlusion_fraction = value
 
     def _make_detector(self, image_side_px: int) -> cv2.aruco.ArucoDetector:
         """The ArUco detector for images whose larger side is ``image_side_px``."""
@@ -375,11 +433,16 @@ class OverheadCamera:
         """The whole frame as the camera sees it (RGB, uint8), without noise."""
         return self.render(None)
 
-    def _degrade(self, view: _View) -> np.ndarray:
+    def _degrade(self, view: _View, occluder: np.ndarray | None = None) -> np.ndarray:
         """Optics and sensor: blur, then Gaussian pixel noise, as an 8-bit grey image (the view's
         buffer). The noise is N(0, std^2) from the camera's generator, drawn in place: the same
-        numbers and the same image as ``rng.normal(0, std, shape)`` added in float32."""
+        numbers and the same image as ``rng.normal(0, std, shape)`` added in float32.
+
+        ``occluder``: a convex polygon (n, 2) in this view's pixels (``occluder_px``) painted in
+        OCCLUDER_GREY over the rendered image first, as an object in the scene; None = nothing."""
         grey = view.grey()
+        if occluder is not None:
+            _paint_convex(grey, occluder, OCCLUDER_GREY)
         p = self.params
         if p.blur_sigma_px > 0.0:
             cv2.GaussianBlur(grey, (0, 0), p.blur_sigma_px, dst=view.blur_buf)
@@ -416,15 +479,22 @@ class OverheadCamera:
     def measure_now(self) -> np.ndarray | None:
         """Render a frame of the current state and measure the pose: [x m, y m, psi rad] or None."""
         corners = None
+        occluded = self._occlusion_fraction > 0.0
         window = self._window()
         if window is not None:
-            corners = self._detect(self._degrade(self._frame(self._roi, window)), self._roi_detector)
+            view = self._frame(self._roi, window)
+            grey = self._degrade(view, self.occluder_px(window) if occluded else None)
+            corners = self._detect(grey, self._roi_detector)
             if corners is not None:
                 corners = corners + np.array(window[:2], dtype=float)
         if corners is None:
             self.full_frames += 1
-            corners = self._detect(self._degrade(self._frame(self._full, None)), self._full_detector)
+            view = self._frame(self._full, None)
+            corners = self._detect(
+                self._degrade(view, self.occluder_px() if occluded else None), self._full_detector
+            )
         self.frames += 1
+        self.occluded_frames += int(occluded)
         if corners is None:
             self.misses += 1
             self._last_px = None
@@ -440,6 +510,35 @@ class OverheadCamera:
         px = np.atleast_2d(np.asarray(px, dtype=float))
         d_cv = np.column_stack(((px - self.principal_px) / self.focal_px, np.ones(len(px))))
         return d_cv @ self._r_world_cv.T
+
+    def project_px(self, points: np.ndarray) -> np.ndarray:
+        """World points (n, 3) in the full image's pixels (n, 2), OpenCV coordinates: the pinhole
+        of ``pixel_rays`` the other way."""
+        d_cv = (np.atleast_2d(np.asarray(points, dtype=float)) - self._cam_pos) @ self._r_world_cv
+        return self.principal_px + self.focal_px * d_cv[:, :2] / d_cv[:, 2:3]
+
+    def occluder_px(self, window: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """The occluding strip's corners (4, 2) in pixels of the full image, or of ``window`` (col0,
+        row0, cols, rows) of it, for the state of the last rendered frame.
+
+        The strip covers ``occlusion_fraction`` of the black square's side (MARKER_SIZE_M, the
+        square the detector finds; the cells of ubvms.xml) from its stern edge, across the
+        square's width. It stays on the square: the white plate's quiet zone around it (0.04 m,
+        2.9 px at 1280 x 960 in the 14 x 13 m pool) is left white. A band in OCCLUDER_GREY across
+        the whole plate reads much like the hull next to it: measured over 20 poses, the same
+        detection rates at every fraction (20, 15, 0 of 20 at 0.05, 0.1, 0.15). Corners from the
+        marker site's pose in the frame's kinematics (``_frame``: the state the image shows), in
+        the marker plane (the site: the cells' top face).
+        """
+        now = self._scratch  # current_kinematics of the last _frame
+        h = MARKER_SIZE_M / 2.0
+        bow = -h + self._occlusion_fraction * MARKER_SIZE_M  # body x of the strip's forward edge
+        body = np.array([[-h, h, 0.0], [bow, h, 0.0], [bow, -h, 0.0], [-h, -h, 0.0]])
+        world = now.site_xpos[self._site_id] + body @ now.site_xmat[self._site_id].reshape(3, 3).T
+        px = self.project_px(world)
+        if window is not None:
+            px = px - np.array(window[:2], dtype=float)
+        return px
 
     def _pose_from_corners(self, corners: np.ndarray) -> np.ndarray:
         """Intersect the corner rays with the marker plane; centre and heading from the square.

@@ -323,3 +323,148 @@ def test_resolution_beyond_the_offscreen_buffer_is_refused() -> None:
     tw = _twin("paper_curve_1obs")
     with pytest.raises(ValueError, match="offscreen buffer"):
         OverheadCamera(tw.model, tw.data, CameraParams(width=2000), np.random.default_rng(0))
+
+
+# ---------------------------------------------------------------------- the occlusion fault
+
+
+def _strip_px(cam: OverheadCamera, x: float, y: float, psi: float, fraction: float) -> np.ndarray:
+    """The occluder's corners in the full image, from the pose the test placed (the truth):
+    ``fraction`` of the black square's side from its stern edge (body -x), across its width."""
+    h, c, s = MARKER_SIZE_M / 2, math.cos(psi), math.sin(psi)
+    uv = [(-h, h), (-h + fraction * MARKER_SIZE_M, h), (-h + fraction * MARKER_SIZE_M, -h), (-h, -h)]
+    return np.array([_project(cam, (x + c * u - s * v, y + s * u + c * v)) for u, v in uv])
+
+
+def _polygon_mask(shape: tuple[int, int], px: np.ndarray, grow_px: float) -> np.ndarray:
+    """Pixels whose centres lie inside the convex polygon ``px`` grown by ``grow_px``."""
+    rows, cols = np.mgrid[: shape[0], : shape[1]]
+    inside = np.ones(shape, bool)
+    centre = px.mean(axis=0)
+    for a, b in zip(px, np.roll(px, -1, axis=0), strict=True):
+        n = np.array([b[1] - a[1], a[0] - b[0]]) / math.hypot(*(b - a))
+        n = n if n @ (centre - a) < 0 else -n  # outward
+        inside &= (cols - a[0]) * n[0] + (rows - a[1]) * n[1] <= grow_px
+    return inside
+
+
+def _counters(cam: OverheadCamera) -> np.ndarray:
+    return np.array([cam.frames, cam.detections, cam.misses, cam.occluded_frames, cam.full_frames])
+
+
+def test_no_occlusion_is_the_camera_without_the_fault() -> None:
+    """occlusion_fraction = 0 (the default, or set): the same poses to the bit, the same random
+    draws, the same counters, and the occluder is never computed."""
+    tw = _twin("paper_curve_1obs")
+    plain = OverheadCamera(tw.model, tw.data, CameraParams(), np.random.default_rng(3))
+    zero = OverheadCamera(tw.model, tw.data, CameraParams(), np.random.default_rng(3))
+    zero.occlusion_fraction = 0.3
+    zero.occlusion_fraction = 0.0
+
+    def never(*_: object) -> np.ndarray:
+        raise AssertionError("occluder computed at occlusion_fraction = 0")
+
+    zero.occluder_px = never  # type: ignore[method-assign]
+    rng = np.random.default_rng(8)
+    try:
+        for _ in range(3):
+            x, y, psi = rng.uniform(0.0, 7.0), rng.uniform(0.0, 9.0), rng.uniform(-math.pi, math.pi)
+            for dx in (0.0, 0.01):  # a jump (the full frame), then a step (the tracking window)
+                _place(tw, x + dx, y, psi)
+                a, b = plain.measure_now(), zero.measure_now()
+                assert a is not None and b is not None
+                np.testing.assert_array_equal(a, b)
+        assert plain._rng.bit_generator.state == zero._rng.bit_generator.state
+        for name in ("frames", "detections", "misses", "full_frames"):
+            assert getattr(plain, name) == getattr(zero, name)
+        assert plain.full_frames == 3 and zero.occluded_frames == 0
+        with pytest.raises(ValueError, match="occlusion_fraction"):
+            zero.occlusion_fraction = 1.5
+    finally:
+        plain.close()
+        zero.close()
+
+
+def test_occlusion_severity_follows_the_marker_geometry() -> None:
+    """The strip against the marker's cells (a cell is 1/6 of the side). 0.05 (2 cm) lies on the
+    stern border row: still found, but the floor-grey strip is a gap in the black border, so the
+    square's stern edge moves bowward by up to the strip (the centre by up to half of it, 1 cm,
+    plus half a pixel): a surge error toward the bow, no sway error. 0.5 hides the border row
+    and half the bits: every frame is a miss, in the tracking window and the full frame.
+    Measured over 20 poses (a full frame and a tracking window each): 0.05 found in 40 of 40
+    (6.0 mm RMS, 10 mm at most), 0.1 in 30 (19.6 mm), 0.15 and more in none."""
+    tw = _twin("paper_curve_1obs")
+    cam = OverheadCamera(tw.model, tw.data, CameraParams(), np.random.default_rng(1))
+    half_px_m = 0.5 * MARKER_SIZE_M / cam.marker_px
+    rng = np.random.default_rng(12)
+    poses = [(rng.uniform(0.0, 7.0), rng.uniform(0.0, 9.0), rng.uniform(-math.pi, math.pi)) for _ in range(3)]
+    try:
+        for fraction in (0.0, 0.05, 0.5):
+            cam.occlusion_fraction = fraction
+            before = _counters(cam)
+            surge, sway = [], []
+            for x, y, psi in poses:
+                _place(tw, x, y, psi)
+                cam._last_px = None
+                for _ in range(2):  # the full frame, then the tracking window
+                    pose = cam.measure_now()
+                    if pose is not None:
+                        c, s = math.cos(psi), math.sin(psi)
+                        ex, ey = pose[0] - x, pose[1] - y
+                        surge.append(c * ex + s * ey)
+                        sway.append(-s * ex + c * ey)
+            frames, found, missed, occluded, full = _counters(cam) - before
+            assert frames == 6 and found + missed == frames
+            assert occluded == (frames if fraction > 0.0 else 0)
+            if fraction == 0.0:
+                assert missed == 0 and full == 3
+                assert max(map(abs, surge + sway)) < 0.002
+            elif fraction == 0.05:
+                assert missed == 0 and full == 3
+                assert all(0.001 < e < fraction * MARKER_SIZE_M / 2 + half_px_m for e in surge)
+                assert max(map(abs, sway)) < 0.005
+            else:
+                assert found == 0 and missed == frames and full == frames  # every miss tries the full frame
+    finally:
+        cam.close()
+
+
+def test_occluder_is_painted_on_the_marker() -> None:
+    """The pixels the occluder changes lie on the marker's projected square and are those of its
+    stern strip (projected from the placed pose, pixel centres inside); the tracking window's
+    painted pixels are the full frame's in that window. Painting draws no random numbers: two
+    cameras of one seed add the same noise, so the images differ only where it was painted."""
+    tw = _twin("paper_curve_1obs")
+    x, y, psi = 2.3, 6.1, 2.4
+    _place(tw, x, y, psi)
+    plain, occl = (OverheadCamera(tw.model, tw.data, CameraParams(), np.random.default_rng(6)) for _ in "ab")
+    occl._last_px = np.array(_project(occl, (x, y)))  # the tracking window around the marker
+    window = occl._window()
+    assert window is not None
+    fractions = (0.05, 0.3)
+    images = []
+    try:
+        for fraction in fractions:
+            occl.occlusion_fraction = fraction
+            for win in (None, window):
+                a = plain._degrade(plain._frame(plain._full if win is None else plain._roi, win)).copy()
+                view = occl._frame(occl._full if win is None else occl._roi, win)
+                images.append((a, occl._degrade(view, occl.occluder_px(win)).copy()))
+        assert plain._rng.bit_generator.state == occl._rng.bit_generator.state
+    finally:
+        plain.close()
+        occl.close()
+    square = _strip_px(occl, x, y, psi, 1.0)  # the whole black square
+    c0, r0, cols, rows = window
+    for k, fraction in enumerate(fractions):
+        (full_a, full_b), (roi_a, roi_b) = images[2 * k : 2 * k + 2]
+        painted = full_a != full_b
+        strip = _strip_px(occl, x, y, psi, fraction)
+        assert not np.any(painted & ~_polygon_mask(painted.shape, square, 1.0))  # on the marker
+        # The pixels whose centres lie in the strip, as the renderer draws, and no other.
+        np.testing.assert_array_equal(painted, _polygon_mask(painted.shape, strip, 0.0))
+        depth, across = (float(np.hypot(*(strip[j] - strip[j - 1]))) for j in (1, 2))
+        assert depth == pytest.approx(fraction * across)
+        assert abs(painted.sum() - depth * across) < 0.5 * (depth + across)  # the strip's area
+        assert np.all((full_b[painted] >= 160) & (full_b[painted] <= 180))  # OCCLUDER_GREY, noise std 2
+        np.testing.assert_array_equal(roi_a != roi_b, painted[r0 : r0 + rows, c0 : c0 + cols])
