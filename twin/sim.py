@@ -94,10 +94,14 @@ class NativeObstacle:
     (``position``, ``velocity``, ``active``, ``activated_at``) from the plugin's state."""
 
     def __init__(self, twin: Twin, instance: int) -> None:
-        self._twin, self._instance = twin, instance
+        # The twin's model and data, not the twin: a reference back would make a cycle, and every
+        # run's MjModel and MjData would wait for a full garbage collection (measured: 40 MB per
+        # 20 runs in one worker, bench/bench_memory.py). Twin.reset makes new obstacles whenever
+        # it makes a new model, so these never go stale.
+        self._model, self._data, self._instance = twin.model, twin.data, instance
 
     def _state(self) -> native_obstacles.ObstacleState:
-        return native_obstacles.obstacle_state(self._twin.model, self._twin.data, self._instance)
+        return native_obstacles.obstacle_state(self._model, self._data, self._instance)
 
     @property
     def position(self) -> tuple[float, float]:
@@ -129,7 +133,8 @@ class Twin:
 
     Inputs are held until changed: fin frequencies go through the fin model
     (MuJoCo actuators with a first-order thrust lag); a body force bypasses the
-    fins and adds to whatever they produce.
+    fins and adds to whatever they produce; a current offset (a fault: a current
+    step or gust) adds to the scenario's water current.
     """
 
     def __init__(self, scenario: Scenario, seed: int | None = None) -> None:
@@ -207,6 +212,8 @@ class Twin:
             ]
         self._f_u = 0.0
         self._f_r = 0.0
+        # mj_resetData zeroed the plugin's offset; the new Current has none.
+        self._current_offset = (0.0, 0.0)
         self._active_pairs: set[tuple[int, int]] = set()
         self._last_touch: dict[tuple[int, int], float] = {}
         self._contact_counts = {"obstacles": 0, "walls": 0}
@@ -241,6 +248,26 @@ class Twin:
         self._f_u, self._f_r = f_u, f_r
         if self.native:
             native.set_body_force(self.model, self.data, self.world.fluid_instance, f_u, f_r)
+
+    def set_current_offset(self, vx: float, vy: float) -> None:
+        """Add (vx, vy) (m/s, world frame) to the scenario's water current from now on: a
+        current step or gust fault. Held until changed, replacing any earlier offset; (0, 0)
+        removes it (the physics is then bit-identical to a run without one); :meth:`reset`
+        zeroes it.
+
+        A step: the water's velocity changes at once, with no Froude-Krylov impulse (the
+        offset adds to the current's velocity, not to its time derivative); the vehicle then
+        follows through its damping and its added mass. Both fluid paths apply it the same way
+        (twin.fluid.Current.set_offset, twin.native.set_current_offset).
+        """
+        vx, vy = float(vx), float(vy)
+        if not (math.isfinite(vx) and math.isfinite(vy)):
+            raise ValueError(f"set_current_offset: vx = {vx}, vy = {vy}: must be finite")
+        self._current_offset = (vx, vy)
+        # Twin.current is the truth in both modes; in python mode it is what FluidModel uses.
+        self.current.set_offset(vx, vy)
+        if self.native:
+            native.set_current_offset(self.model, self.data, self.world.fluid_instance, vx, vy)
 
     def set_fin_frequencies(self, left_hz: float, right_hz: float) -> None:
         """Command the left and right ribbon-fin frequencies (Hz), clipped to +-fin_max_hz;
@@ -408,6 +435,12 @@ class Twin:
     def time(self) -> float:
         """Simulated time (s)."""
         return float(self.data.time)
+
+    @property
+    def current_offset(self) -> tuple[float, float]:
+        """The current offset (vx m/s, vy m/s), world frame, of :meth:`set_current_offset`;
+        (0.0, 0.0) after :meth:`reset`."""
+        return self._current_offset
 
     def truth(self) -> np.ndarray:
         """True state [x m, y m, psi rad, u m/s, v m/s, r rad/s] (paper's convention)."""
