@@ -20,8 +20,8 @@ it in the twin's loop (``twin.loop.ClosedLoop(scenario, controller=...)``).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -29,7 +29,7 @@ from controllers.allocation import FinMap
 from controllers.eso import EsoGains, ExtendedStateObserver
 from controllers.guidance import SplinePath, horizon_reference, progress_target
 from controllers.model import ModelParams
-from controllers.nmpc import Nmpc, NmpcConfig
+from controllers.nmpc import Nmpc, NmpcConfig, NmpcResult
 from controllers.tracking import ObstacleTracker, TrackingConfig
 
 # The reference runs this far past the path's end, so the vehicle is not pulled to a stop on
@@ -45,6 +45,11 @@ class AutopilotConfig:
     ``gate_m``, ``gate_sigma``: a detection farther than gate_m + gate_sigma * (the track's
     position std) from every track starts a new one (m; ObstacleTracker.associate).
     ``obstacle_slots``: how many tracks (the nearest) the NMPC takes.
+    ``max_failed_solves``: failed or late solves in a row (each applies the previous plan's
+    next input) after which the fins stop until a solve succeeds in time.
+    ``pose_timeout_s``: the fins stop while the last pose is older than this (s).
+    ``enforce_wall_deadline``: a solve whose measured time exceeds Ts is late too (else only
+    counted; only injected slow solves are late, so runs repeat).
     """
 
     model: ModelParams
@@ -59,6 +64,69 @@ class AutopilotConfig:
     gate_sigma: float = 0.0
     track_timeout_s: float | None = None
     obstacle_slots: int = 1
+    max_failed_solves: int = 5
+    pose_timeout_s: float = 1.0
+    enforce_wall_deadline: bool = False
+
+
+@dataclass(frozen=True)
+class SolveFault:
+    """A fault of one NMPC solve on the vehicle's computer (injected by the twin, twin/faults.py):
+    ``limited``: the solve is cut at the injected iteration limit; ``nan``: a NaN reaches the
+    solve's parameters (the state estimate); ``solve_s``: the solve takes this long (s), past
+    the deadline Ts; None: as long as it takes."""
+
+    limited: bool = False
+    nan: bool = False
+    solve_s: float | None = None
+
+
+NO_FAULT = SolveFault()
+
+
+class SolveFaultSource:
+    """What the autopilot asks before each solve (twin/faults.py SolverFaultInjector is one):
+    ``max_iter`` is the iteration limit a limited solve uses (None: none is ever limited)."""
+
+    max_iter: int | None = None
+
+    def __call__(self, t: float) -> SolveFault:
+        return NO_FAULT
+
+
+@dataclass
+class Health:
+    """What the autopilot did about faults, for summary.json's ``faults.autopilot``.
+
+    Counts of control cycles unless named in seconds: ``deadline_misses`` solves that came
+    after Ts (injected slow solves, and measured overruns when the deadline is enforced);
+    ``wall_overruns`` solves whose measured wall time on this machine exceeded Ts (always
+    counted; a machine figure, summary.json's ``nmpc_overruns``); ``failed_solves`` solves
+    the solver did not finish (iteration limit, NaN, ...);
+    ``fallbacks`` cycles that applied the previous plan's next input instead; ``safe_stops``
+    times the fins were stopped after more than max_failed_solves failures in a row, and
+    ``safe_stop_s`` the time they stayed stopped; ``pose_timeouts`` / ``pose_lost_s`` the
+    same for a pose older than pose_timeout_s; ``coasting_s`` control time with no new pose
+    since the previous cycle (the ESO runs on its model); ``stale_frames`` frames that came after
+    a newer one (late) and were dropped; ``non_finite_inputs`` solutions with NaN or infinite
+    inputs (taken as failed).
+    """
+
+    deadline_misses: int = 0
+    wall_overruns: int = 0
+    failed_solves: int = 0
+    fallbacks: int = 0
+    safe_stops: int = 0
+    safe_stop_s: float = 0.0
+    pose_timeouts: int = 0
+    pose_lost_s: float = 0.0
+    coasting_s: float = 0.0
+    stale_frames: int = 0
+    non_finite_inputs: int = 0
+
+    def as_dict(self) -> dict:
+        """The counts, and the durations to the microsecond (sums of Ts)."""
+        return {k: round(v, 6) if isinstance(v, float) else v for k, v in self.__dict__.items()}
 
 
 def _nan3() -> np.ndarray:
@@ -71,7 +139,10 @@ class Plan:
 
     ``x_pred``: (Np + 1, 6) predicted states or None (no solve); ``obstacles_pred`` (m, Np, 2),
     ``obstacles_now`` (m, 2) and ``r_th`` (m,) are the tracks the NMPC took (m; m; m);
-    ``solved``: the solver's success, None when nothing was solved this cycle.
+    ``solved``: the solver's success, None when nothing was solved this cycle; ``solve_time_s``
+    the solve's duration (s; an injected slow solve's, else measured); ``late``: it came after
+    Ts; ``fallback``: the previous plan's next input was applied instead; ``safe_stop``: why the
+    fins are stopped ("solver", "pose"), "" when they are not.
     """
 
     x_pred: np.ndarray | None = None
@@ -81,6 +152,9 @@ class Plan:
     solved: bool | None = None
     status: str = ""
     solve_time_s: float | None = None
+    late: bool = False
+    fallback: bool = False
+    safe_stop: str = ""
 
 
 @dataclass(frozen=True)
@@ -111,7 +185,11 @@ class Autopilot:
     """
 
     def __init__(
-        self, config: AutopilotConfig, waypoints: Sequence[Sequence[float]], desired_speed_mps: float
+        self,
+        config: AutopilotConfig,
+        waypoints: Sequence[Sequence[float]],
+        desired_speed_mps: float,
+        solve_faults: SolveFaultSource | Callable[[float], SolveFault] | None = None,
     ) -> None:
         self.config = config
         self.path = SplinePath(waypoints, extension_m=PATH_EXTENSION_M)
@@ -133,6 +211,18 @@ class Autopilot:
         self._s_est = 0.0
         self._s_ref = 0.0
         self.nmpc.reset()
+        self.solve_faults = solve_faults
+        limit = getattr(solve_faults, "max_iter", None)
+        # The solver a limited solve uses: the same problem, cut at the injected iteration limit.
+        self._nmpc_limited = (
+            Nmpc(replace(config.nmpc, max_iter=int(limit)), config.model, config.fins) if limit else None
+        )
+        self.health = Health()
+        self._plan_moves = np.zeros((config.nmpc.moves, 2))  # the last plan solved in time
+        self._plan_age = 0  # cycles since it was made
+        self._failures = 0  # failed or late solves in a row
+        self._stopped = ""  # why the fins are stopped now ("" = they are not)
+        self._pose_seen = -math.inf  # the capture time of the newest pose the last cycle had
 
     # ------------------------------------------------------------------------------ camera
     def _segments(self, a: float, b: float) -> list[tuple[float, float, float]]:
@@ -152,10 +242,13 @@ class Autopilot:
         """A camera frame captured at ``t_capture`` (s) was delivered: its pose [x m, y m, psi
         rad], or None when the frame gave none (the ESO then coasts over the interval)."""
         if pose is None:
-            if self.initialised:
+            if self.initialised and t_capture > self.t_eso:
                 for f_u, f_r, d in self._segments(self.t_eso, t_capture):
                     self.eso.coast(f_u, f_r, d)
                 self.t_eso = t_capture
+            return
+        if self.initialised and t_capture <= self.t_measured:
+            self.health.stale_frames += 1  # a late frame after a newer one: the ESO is past it
             return
         self.last_pose = np.array(pose, dtype=float)
         self.t_measured = t_capture
@@ -216,6 +309,75 @@ class Autopilot:
             pred, now, r_th = pred[keep], now[keep], r_th[keep]
         return pred, now, r_th
 
+    def _solve(
+        self,
+        fault: SolveFault,
+        x0: np.ndarray,
+        d_hat: np.ndarray,
+        xref: np.ndarray,
+        now: np.ndarray,
+        pred: np.ndarray,
+        r_th: np.ndarray,
+    ) -> tuple[NmpcResult, float, bool]:
+        """One solve with its fault: the result, its duration (s) and whether it came after Ts."""
+        cfg = self.config
+        nmpc = self.nmpc
+        if fault.limited and self._nmpc_limited is not None:
+            nmpc = self._nmpc_limited
+            nmpc.warm_start = self.nmpc.warm_start  # the same warm start, cut at the limit
+        if fault.nan:
+            x0 = x0.copy()
+            x0[0] = math.nan
+        res = nmpc.solve(x0, d_hat, self._tau, xref, now, pred, r_th, cfg.use_prior)
+        if nmpc is not self.nmpc:
+            self.nmpc.warm_start = nmpc.warm_start
+        h = self.health
+        overrun = res.solve_time_s > self.ts_s
+        h.wall_overruns += overrun
+        late = fault.solve_s is not None or (cfg.enforce_wall_deadline and overrun)
+        solve_s = fault.solve_s if fault.solve_s is not None else res.solve_time_s
+        return res, solve_s, late
+
+    def _decide(self, t: float, res: NmpcResult, late: bool) -> tuple[np.ndarray, bool, str]:
+        """The input to apply [f_u N, f_r N m], whether it is the previous plan's (a fallback),
+        and why the fins stop ("" = they run)."""
+        cfg, h = self.config, self.health
+        finite = bool(np.all(np.isfinite(res.u)))
+        h.non_finite_inputs += not finite
+        ok = bool(res.success) and finite
+        h.failed_solves += not ok
+        h.deadline_misses += late
+        if ok and not late:
+            self._plan_moves = res.moves.copy()
+            self._plan_age = 0
+            self._failures = 0
+            u, fallback = res.u, False
+        else:
+            # The previous plan's next input (held at its last move): what a real autopilot has
+            # at the deadline when no new plan has come.
+            self._failures += 1
+            self._plan_age += 1
+            u = self._plan_moves[min(self._plan_age, len(self._plan_moves) - 1)]
+            fallback = True
+            h.fallbacks += 1
+        stop = ""
+        if self._failures > cfg.max_failed_solves:
+            stop = "solver"
+        elif t - self.t_measured > cfg.pose_timeout_s:
+            stop = "pose"
+        if stop:
+            if self._stopped != stop:
+                if stop == "solver":
+                    h.safe_stops += 1
+                else:
+                    h.pose_timeouts += 1
+            if stop == "solver":
+                h.safe_stop_s += self.ts_s
+            else:
+                h.pose_lost_s += self.ts_s
+        self._stopped = stop
+        return u, fallback, stop
+
     def control(self, t: float) -> Command:
         """One control cycle at t (s): the state estimate, the path reference, the NMPC, the fin
         frequencies. Before the first pose the fins stay off."""
@@ -226,6 +388,9 @@ class Autopilot:
             plan = Plan(obstacles_pred=np.zeros((0, n, 2)), status="no pose")
             return Command(self._freqs, (float(self._tau[0]), float(self._tau[1])), plan)
         meas = self.last_pose
+        if self.t_measured <= self._pose_seen:
+            self.health.coasting_s += ts  # no new pose since the last cycle: the ESO's model only
+        self._pose_seen = self.t_measured
         if cfg.use_eso:
             est, vel = self.believed_pose(t)  # type: ignore[misc]
             x_m, y_m, psi_m = est
@@ -253,11 +418,13 @@ class Autopilot:
         xref = horizon_reference(ref3, u_ref, ts, cfg.model, d_hat[1])
         self.tracker.predict(t)
         pred, now, r_th = self._nmpc_obstacles(np.array([x_m, y_m]), ts)
-        res = self.nmpc.solve(x0, d_hat, self._tau, xref, now, pred, r_th, cfg.use_prior)
-        self._freqs = cfg.fins.to_frequencies(*res.u)
+        fault = self.solve_faults(t) if self.solve_faults is not None else NO_FAULT
+        res, solve_s, late = self._solve(fault, x0, d_hat, xref, now, pred, r_th)
+        u, fallback, stop = self._decide(t, res, late)
+        self._freqs = (0.0, 0.0) if stop else cfg.fins.to_frequencies(*u)
         self._tau = np.array(cfg.fins.to_wrench(*self._freqs))
         self._inputs.append((float(t), (float(self._tau[0]), float(self._tau[1]))))
-        plan = Plan(res.x_pred, pred, now, r_th, bool(res.success), res.status, res.solve_time_s)
+        plan = Plan(res.x_pred, pred, now, r_th, bool(res.success), res.status, solve_s, late, fallback, stop)
         tracks = {
             oid: (tr.position.copy(), tr.velocity.copy(), float(tr.r_th))
             for oid, tr in self.tracker.tracks.items()

@@ -690,6 +690,15 @@ class Nmpc:
         self._fill: tuple[np.ndarray, np.ndarray, np.ndarray] = ()  # type: ignore[assignment]
         self._z = np.zeros(6 * nc)  # the warm start [moves | lam_x | lam_g]
 
+    @property
+    def warm_start(self) -> np.ndarray:
+        """The warm start the next solve begins from: [moves | lam_x | lam_g]."""
+        return self._z
+
+    @warm_start.setter
+    def warm_start(self, z: np.ndarray) -> None:
+        self._z = np.array(z, dtype=float)
+
     def reset(self, u0: tuple[float, float] = (0.0, 0.0)) -> None:
         """Forget the warm start."""
         nc = self.cfg.moves

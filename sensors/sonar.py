@@ -175,6 +175,9 @@ class ScanningSonar:
     they are now.
 
     Counters: ``pings``, ``scans`` (completed), ``returns`` (range bins that echoed, summed).
+
+    ``hold_head`` (a stuck head, a fault): while True the head does not step; the pings go on
+    at its angle and the scan under way completes that many pings later.
     """
 
     def __init__(
@@ -214,6 +217,8 @@ class ScanningSonar:
         self.pings = 0
         self.scans = 0
         self.returns = 0
+        self.hold_head = False
+        self._held = 0  # pings fired with the head held (it steps once per other ping)
 
     def _angle(self, pos: int) -> float:
         return self._start_rad + pos * self._step_rad
@@ -262,8 +267,11 @@ class ScanningSonar:
         mujoco.mj_kinematics(self.model, dst)
 
     def _ping(self) -> Ping:
-        p, k = self.params, self.pings
-        pos = self._head_position(k)
+        p = self.params
+        if self.hold_head:
+            self._held += 1
+        k = self.pings - self._held  # the head's steps so far, less one
+        pos = self._head_position(k) if k >= 0 else 0
         d = self._scratch
         # Head frame -> site frame (the head position's rotation, precomputed) -> world (site_xmat).
         np.matmul(d.site_xmat[self._site].reshape(3, 3), self._local[pos], out=self._world)
@@ -296,7 +304,7 @@ class ScanningSonar:
                     counts[b] = counts.get(b, 0) + 1
         bins = sorted(counts)
         self.pings += 1
-        end = self.pings % self._n == 0
+        end = not self.hold_head and (self.pings - self._held) % self._n == 0
         if end:
             self.scans += 1
         self.returns += len(bins)

@@ -14,10 +14,11 @@ from twin.scenario import load_scenario
 
 SUMMARY_KEYS = {
     "success", "reached_goal", "status", "diverged_at_s", "divergence", "collisions", "contacts",
-    "clearance_m", "travelled_m", "path_length_m", "cross_track_m", "nmpc_ms", "nmpc_failures", "sim_s",
-    "wall_s", "realtime_factor", "seed", "scenario", "sensors",
+    "clearance_m", "travelled_m", "path_length_m", "cross_track_m", "nmpc_ms", "nmpc_failures",
+    "nmpc_overruns", "sim_s",
+    "wall_s", "realtime_factor", "seed", "scenario", "sensors", "faults",
 }  # fmt: skip
-WALL_KEYS = {"wall_s", "realtime_factor", "nmpc_ms"}
+WALL_KEYS = {"wall_s", "realtime_factor", "nmpc_ms", "nmpc_overruns"}
 
 
 @pytest.fixture(scope="module")

@@ -34,6 +34,7 @@ from controllers.guidance import SplinePath
 from controllers.model import ModelParams
 from controllers.nmpc import NmpcConfig
 from controllers.tracking import TrackingConfig
+from twin.faults import ActuatorFaults, SolverFaultInjector
 from twin.metrics import SafetyMonitor, stats
 from twin.scenario import Scenario
 from twin.sensing import ObstacleSensing, PoseSensing
@@ -144,6 +145,9 @@ def autopilot_config(sc: Scenario, plant_fins: FinParams) -> AutopilotConfig:
         # sonar's are kept (an obstacle out of range keeps its growing r_th).
         track_timeout_s=son.track_timeout_scans * son.device().scan_period_s if scanning else None,
         obstacle_slots=slots,
+        max_failed_solves=c.max_failed_solves,
+        pose_timeout_s=c.pose_timeout_s,
+        enforce_wall_deadline=c.enforce_wall_deadline,
     )
 
 
@@ -195,11 +199,17 @@ class ClosedLoop:
         self.seed = self.tw.seed
         # The truth's path, for the metrics (the controller keeps its own).
         self.path = SplinePath(sc.path.waypoints, extension_m=PATH_EXTENSION_M)
+        # Solver faults reach the paper's autopilot only: another controller has its own solver.
+        self.solver_faults = SolverFaultInjector(sc.faults, self.seed)
+        self.actuator_faults = ActuatorFaults(sc.faults)
         self.controller: Controller = (
             controller
             if controller is not None
             else Autopilot(
-                autopilot_config(sc, self.tw.world.fins), sc.path.waypoints, sc.path.desired_speed_mps
+                autopilot_config(sc, self.tw.world.fins),
+                sc.path.waypoints,
+                sc.path.desired_speed_mps,
+                solve_faults=self.solver_faults if self.solver_faults.any else None,
             )
         )
         self._ran = False
@@ -221,6 +231,19 @@ class ClosedLoop:
             return self._run(progress, recorder)
         finally:
             self.pose.close()
+
+    def _fault_figures(self) -> dict:
+        """summary.json's ``faults.injected``: each fault that is on, by group, and how often it
+        fired (groups with none on are left out)."""
+        act = self.actuator_faults.figures()
+        groups = {
+            "camera": self.pose.fault_figures(),
+            "sonar": self.obstacles.fault_figures(),
+            "fins": {k: v for k, v in act.items() if k != "current_step"},
+            "water": {k: v for k, v in act.items() if k == "current_step"},
+            "solver": self.solver_faults.figures(),
+        }
+        return {k: v for k, v in groups.items() if v}
 
     def _track_of(self, obstacle_xy: np.ndarray, tracks: dict[int, Any]) -> Any:
         """The track nearest a true obstacle (within the gate), for the time series only."""
@@ -266,7 +289,20 @@ class ClosedLoop:
         wall0 = time.perf_counter()
         next_progress = 1.0
 
-        def scan_done(t: float, detections: list[tuple[float, float, float]]) -> None:
+        act = self.actuator_faults if self.actuator_faults.any else None
+        edges = act.edges() if act is not None else []
+        fin_hz = (0.0, 0.0)  # the last commanded fin frequencies
+        max_hz = tw.world.fins.max_hz
+
+        def set_fins(t: float) -> None:
+            if act is None:
+                tw.set_fin_frequencies(*fin_hz)
+            else:
+                tw.set_fin_frequencies(*act.fin_command(t, *fin_hz, max_hz))
+
+        def scan_done(t: float, detections: list[tuple[float, float, float]] | None) -> None:
+            if detections is None:  # a fault kept the scan from arriving
+                return
             ids = ctl.on_scan(t, detections)
             sonar.note_tracks(detections, list(ids))
 
@@ -282,6 +318,13 @@ class ClosedLoop:
             while next_entry < len(schedule) and t >= schedule[next_entry][0] - SCHEDULE_EPS_S:
                 tw.set_arm_targets(**schedule[next_entry][1])  # held by the servos until changed
                 next_entry += 1
+            if act is not None:
+                while edges and t >= edges[0] - SCHEDULE_EPS_S:
+                    edges.pop(0)
+                    set_fins(t)  # a fin fault starts now
+                offset = act.current(t)
+                if offset is not None:
+                    tw.set_current_offset(*offset)
             if k % n_cam == 0:
                 pose.capture(t, truth)
             for m in pose.deliver(t):
@@ -303,7 +346,10 @@ class ClosedLoop:
             if k % n_ctrl == 0:
                 cmd = ctl.control(t)
                 plan = cmd.plan
-                tw.set_fin_frequencies(*cmd.fin_hz)  # held until the next cycle
+                fin_hz = cmd.fin_hz
+                set_fins(t)  # held until the next cycle
+                if act is not None:
+                    act.account(t)
                 waiting += not np.all(np.isfinite(cmd.pose_measured))
                 if plan.solved is not None:
                     solve_ms.append((plan.solve_time_s or 0.0) * 1000.0)
@@ -350,6 +396,7 @@ class ClosedLoop:
                 step_of(pose.next_delivery_s, k) if math.isfinite(pose.next_delivery_s) else n_total,
                 step_of(sonar.next_ping_s(), k) if not n_scan else n_total,
                 step_of(schedule[next_entry][0], k) if next_entry < len(schedule) else n_total,
+                step_of(edges[0], k) if edges else n_total,
                 step_of(next_progress, k) if progress is not None else n_total,
                 step_of(recorder.next_frame_s, k)
                 if recorder is not None and math.isfinite(recorder.next_frame_s)
@@ -364,9 +411,12 @@ class ClosedLoop:
             k = k_next
 
         wall = time.perf_counter() - wall0
+        if act is not None:
+            act.account(tw.time if diverged is None else diverged.time_s)
         # MuJoCo may have reset the data (time back to 0): the run lasted until the divergence.
         sim = tw.time if diverged is None else diverged.time_s
         reached = reached and diverged is None
+        health = getattr(ctl, "health", None)  # what the autopilot did about faults
         summary = {
             "success": bool(reached and monitor.collisions == 0),
             "reached_goal": bool(reached),
@@ -381,6 +431,9 @@ class ClosedLoop:
             "cross_track_m": stats(cross, ("mean", "rms", "max")),
             "nmpc_ms": stats(solve_ms, ("median", "p95", "max")),
             "nmpc_failures": int(failures),
+            # Solves whose measured time on this machine exceeded Ts (a machine figure, like
+            # nmpc_ms: late only with controller.enforce_wall_deadline).
+            "nmpc_overruns": int(getattr(health, "wall_overruns", 0)) if health is not None else None,
             "sim_s": float(sim),
             "wall_s": float(wall),
             "realtime_factor": float(sim / wall) if wall > 0 else None,
@@ -390,6 +443,14 @@ class ClosedLoop:
                 "camera": pose.figures(),
                 "sonar": sonar.figures(),
                 "control_cycles_without_pose": int(waiting),
+            },
+            "faults": {
+                "injected": self._fault_figures(),
+                "autopilot": (
+                    {k: v for k, v in health.as_dict().items() if k != "wall_overruns"}
+                    if health is not None
+                    else None
+                ),
             },
         }
         return RunResult(summary, columns, np.array(rows, dtype=float))

@@ -400,6 +400,24 @@ class ControllerConfig:
     fin_lever_arm_m: float | None = _f(
         None, "believed fin lever arm (m); unset = the plant's", gt=0.0, le=2.0
     )
+    max_failed_solves: int = _f(
+        5,
+        "failed or late NMPC solves in a row (each applies the previous plan's next input) after "
+        "which the fins stop until a solve succeeds in time",
+        ge=1,
+        le=10000,
+    )
+    pose_timeout_s: float = _f(
+        1.0,
+        "the fins stop while the last pose is older than this (s); the ESO coasts before",
+        gt=0.0,
+        le=3600.0,
+    )
+    enforce_wall_deadline: bool = _f(
+        False,
+        "also take a solve whose measured wall time exceeds Ts as late (this machine's timing, so "
+        "runs are no longer repeatable); off: every solve is timed and overruns only counted",
+    )
 
 
 @dataclass(frozen=True)
@@ -546,6 +564,150 @@ class SensorsConfig:
     sonar: SonarConfig = field(default_factory=SonarConfig)
 
 
+Window = tuple[float, float]  # [from s, until s] of simulated time; until may be inf
+
+
+@dataclass(frozen=True)
+class CameraFaults:
+    """``[faults.camera]``: what the overhead camera's link and view throw at the vehicle. Each
+    draw comes from its own generator split from the seed (twin/faults.py)."""
+
+    drop_probability: float = _f(0.0, "each frame is lost on the link with this probability", ge=0.0, le=1.0)
+    latency_spike_probability: float = _f(
+        0.0, "each frame arrives latency_spike_s late with this probability (out of order)", ge=0.0, le=1.0
+    )
+    latency_spike_s: float = _f(0.5, "the extra delay of a late frame (s)", gt=0.0, le=60.0)
+    blackout_window_s: tuple[float, float] | None = _f(
+        None,
+        "[from, until] (s): no frame arrives in this window; unset = none",
+        ge=0.0,
+        le=MAX_DURATION_S,
+        allow_inf=True,
+    )
+    occlusion_fraction: float = _f(
+        0.0,
+        "rendered camera only: this fraction of the marker's side covered from its stern edge by a "
+        "strip of the floor's grey (a cable, the arm) in every frame of occlusion_window_s",
+        ge=0.0,
+        le=1.0,
+    )
+    occlusion_window_s: tuple[float, float] | None = _f(
+        None,
+        "[from, until] (s) of the occlusion; unset = the whole run",
+        ge=0.0,
+        le=MAX_DURATION_S,
+        allow_inf=True,
+    )
+
+
+@dataclass(frozen=True)
+class SonarFaults:
+    """``[faults.sonar]``: what the sonar's head, link and the water throw at the vehicle."""
+
+    miss_probability: float = _f(
+        0.0, "each scan is lost whole (no echo of it arrives) with this probability", ge=0.0, le=1.0
+    )
+    clutter_per_scan: float = _f(
+        0.0,
+        "false returns per scan (Poisson mean), each an echo at a random bearing and a range "
+        "uniform in [0.3 m, range]",
+        ge=0.0,
+        le=100.0,
+    )
+    blind_sector_deg: tuple[float, float] | None = _f(
+        None,
+        "[from, to] head angle (deg, body frame, + to port, counter-clockwise from 'from' to 'to') "
+        "where the sonar sees nothing; unset = none",
+        ge=-180.0,
+        le=180.0,
+    )
+    stuck_window_s: tuple[float, float] | None = _f(
+        None,
+        "[from, until] (s): the head stops turning (pings go on at one angle; the ideal sonar "
+        "completes no scan); unset = none",
+        ge=0.0,
+        le=MAX_DURATION_S,
+        allow_inf=True,
+    )
+
+
+@dataclass(frozen=True)
+class FinFaults:
+    """``[faults.fins]``: a fin that stalls and thrust that is lost."""
+
+    stuck_fin: str = _f("none", "the fin that sticks from stuck_from_s", choices=("none", "left", "right"))
+    stuck_hz: float = _f(0.0, "the frequency the stuck fin keeps (Hz; 0 = stalled)", ge=-100.0, le=100.0)
+    stuck_from_s: float = _f(0.0, "when the fin sticks (s)", ge=0.0, le=MAX_DURATION_S)
+    thrust_gain: float = _f(
+        1.0, "both fins' thrust times this from thrust_loss_from_s (1 = none)", ge=0.0, le=1.0
+    )
+    thrust_loss_from_s: float = _f(0.0, "when the thrust is lost (s)", ge=0.0, le=MAX_DURATION_S)
+
+
+@dataclass(frozen=True)
+class WaterFaults:
+    """``[faults.water]``: a current step or gust the ESOs' disturbance bound does not assume."""
+
+    current_step_mps: tuple[float, float] = _f(
+        (0.0, 0.0),
+        "added to the water current in current_step_window_s (m/s, world x and y)",
+        ge=-2.0,
+        le=2.0,
+    )
+    current_step_window_s: tuple[float, float] = _f(
+        (0.0, math.inf),
+        "[from, until] (s): a step from 'from'; a gust when 'until' is finite",
+        ge=0.0,
+        le=MAX_DURATION_S,
+        allow_inf=True,
+    )
+
+
+@dataclass(frozen=True)
+class SolverFaults:
+    """``[faults.solver]``: the vehicle computer's NMPC failing (handled by the autopilot:
+    controller.max_failed_solves)."""
+
+    max_iter: int | None = _f(
+        None, "every solve in max_iter_window_s is cut at this many iterations; unset = none", ge=1, le=1000
+    )
+    max_iter_window_s: tuple[float, float] | None = _f(
+        None,
+        "[from, until] (s) of the iteration limit; unset = the whole run",
+        ge=0.0,
+        le=MAX_DURATION_S,
+        allow_inf=True,
+    )
+    nan_probability: float = _f(
+        0.0,
+        "each solve gets a NaN in its parameters (the state estimate) with this probability",
+        ge=0.0,
+        le=1.0,
+    )
+    slow_probability: float = _f(
+        0.0, "each solve takes slow_solve_s (past the deadline Ts) with this probability", ge=0.0, le=1.0
+    )
+    slow_solve_s: float = _f(
+        0.5,
+        "how long a slow solve takes (s of the vehicle's computer); must exceed controller.ts_s",
+        gt=0.0,
+        le=60.0,
+    )
+
+
+@dataclass(frozen=True)
+class FaultsConfig:
+    """``[faults]``: faults injected at run time, all off by default (twin/faults.py). Each
+    fires over a time window or with a probability, from its own generator split from the seed;
+    summary.json's ``faults`` object counts what fired and what the autopilot did."""
+
+    camera: CameraFaults = field(default_factory=CameraFaults)
+    sonar: SonarFaults = field(default_factory=SonarFaults)
+    fins: FinFaults = field(default_factory=FinFaults)
+    water: WaterFaults = field(default_factory=WaterFaults)
+    solver: SolverFaults = field(default_factory=SolverFaults)
+
+
 @dataclass(frozen=True)
 class RecordingConfig:
     """``[recording]``: what ``twin run`` writes to its Rerun recording (twin/recording.py)."""
@@ -623,6 +785,7 @@ class Scenario:
     sensors: SensorsConfig = field(default_factory=SensorsConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
     manipulator: ManipulatorConfig = field(default_factory=ManipulatorConfig)
+    faults: FaultsConfig = field(default_factory=FaultsConfig)
     obstacles: tuple[ObstacleConfig, ...] = ()
     source: str = "<memory>"
 
@@ -643,6 +806,7 @@ _SECTION_TYPES: dict[str, type] = {
     "sensors": SensorsConfig,
     "recording": RecordingConfig,
     "manipulator": ManipulatorConfig,
+    "faults": FaultsConfig,
 }
 
 
@@ -1089,6 +1253,37 @@ def work_estimate(sc: Scenario) -> dict[str, int]:
     }
 
 
+def _check_faults(sc: Scenario) -> None:
+    f, src = sc.faults, sc.source
+    windows = (
+        ("camera.blackout_window_s", f.camera.blackout_window_s),
+        ("camera.occlusion_window_s", f.camera.occlusion_window_s),
+        ("sonar.stuck_window_s", f.sonar.stuck_window_s),
+        ("water.current_step_window_s", f.water.current_step_window_s),
+        ("solver.max_iter_window_s", f.solver.max_iter_window_s),
+    )
+    for key, w in windows:
+        if w is not None and not w[1] > w[0]:
+            raise _fail(src, f"faults.{key}", list(w), "must be [from, until] with until > from (s)")
+    if f.camera.occlusion_fraction > 0.0 and sc.sensors.camera.mode != "rendered":
+        raise _fail(
+            src,
+            "faults.camera.occlusion_fraction",
+            f.camera.occlusion_fraction,
+            'needs sensors.camera.mode = "rendered": the ideal camera has no image to occlude',
+        )
+    sector = f.sonar.blind_sector_deg
+    if sector is not None and sector[0] == sector[1]:
+        raise _fail(src, "faults.sonar.blind_sector_deg", list(sector), "from and to must differ (deg)")
+    if f.solver.slow_probability > 0.0 and not f.solver.slow_solve_s > sc.controller.ts_s:
+        raise _fail(
+            src,
+            "faults.solver.slow_solve_s",
+            f.solver.slow_solve_s,
+            f"must exceed controller.ts_s ({sc.controller.ts_s:g} s): a slow solve misses its deadline",
+        )
+
+
 def _check_consistency(sc: Scenario) -> None:
     """Checks that involve more than one key."""
     src, pool = sc.source, sc.pool
@@ -1098,6 +1293,7 @@ def _check_consistency(sc: Scenario) -> None:
     _check_sensors(sc)
     _check_manipulator(sc)
     _check_controller(sc)
+    _check_faults(sc)
     _check_path(sc)
     _check_vehicle(sc)
     start = sc.vehicle.initial_state[:2]

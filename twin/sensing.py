@@ -13,6 +13,8 @@ The truth enters here only for the figures (pose error, false tracks).
 
 from __future__ import annotations
 
+import dataclasses
+import heapq
 import math
 from collections.abc import Callable
 
@@ -22,6 +24,7 @@ from sensors.camera import CameraParams, OverheadCamera
 from sensors.ideal import IdealPoseCamera, IdealSonar
 from sensors.measurements import PoseMeasurement
 from sensors.sonar import Ping, ScanningSonar, SonarDetector
+from twin.faults import CameraFaultInjector, SonarFaultInjector
 from twin.rng import component_rng
 from twin.scenario import Scenario
 from twin.sim import Twin
@@ -40,6 +43,8 @@ class PoseSensing:
     def __init__(self, sc: Scenario, tw: Twin, seed: int) -> None:
         cfg = sc.sensors.camera
         self.mode = cfg.mode
+        self.faults = CameraFaultInjector(sc.faults, seed)
+        self._late: list[tuple[float, float, PoseMeasurement]] = []  # (delivery, capture, frame)
         rng = component_rng(seed, "sensors/camera")
         if cfg.mode == "ideal":
             self.camera: IdealPoseCamera | OverheadCamera = IdealPoseCamera(
@@ -60,18 +65,35 @@ class PoseSensing:
         self._errors: list[np.ndarray] = []
 
     def capture(self, t: float, truth: np.ndarray) -> None:
-        """A frame is due at t (s)."""
+        """A frame is due at t (s): taken, unless a fault loses it (it is then not rendered)."""
+        if self.faults.lost(t):
+            return
+        if isinstance(self.camera, OverheadCamera):
+            self.camera.occlusion_fraction = self.faults.occlusion(t)
         self._truth_at[t] = truth[:3].copy()
         self.camera.capture(t)
 
     @property
     def next_delivery_s(self) -> float:
         """When the next frame is delivered (s); inf when none is pending."""
-        return self.camera.next_delivery_s
+        late = self._late[0][0] if self._late else math.inf
+        return min(self.camera.next_delivery_s, late)
 
     def deliver(self, t: float) -> list[PoseMeasurement]:
-        """The frames delivered by t (s), oldest first (their pose errors are kept)."""
+        """The frames delivered by t (s), in the order they arrive (a late frame after the ones
+        that overtook it); their pose errors are kept."""
         out = self.camera.deliver(t)
+        if self.faults.cfg.latency_spike_probability > 0.0:
+            ready = []
+            for m in out:
+                extra = self.faults.extra_delay_s()
+                if extra > 0.0:
+                    heapq.heappush(self._late, (m.t_deliver + extra, m.t_capture, m))
+                else:
+                    ready.append((m.t_deliver, m.t_capture, m))
+            while self._late and self._late[0][0] <= t + 1e-9:
+                ready.append(heapq.heappop(self._late))
+            out = [m for _, _, m in sorted(ready, key=lambda e: (e[0], e[1]))]
         for m in out:
             truth = self._truth_at.pop(m.t_capture)
             if m.pose is not None:
@@ -97,6 +119,10 @@ class PoseSensing:
             out["full_frames"] = int(cam.full_frames)
         return out
 
+    def fault_figures(self) -> dict:
+        """The camera's faults that are on, and how often each fired (summary.json)."""
+        return self.faults.figures()
+
     def close(self) -> None:
         if isinstance(self.camera, OverheadCamera):
             self.camera.close()
@@ -116,6 +142,8 @@ class ObstacleSensing:
         # The head in the body frame (x forward, y to port, m), as the vehicle's calibration knows it.
         self.sonar_offset_m = tuple(float(v) for v in tw.model.site(SONAR_SITE).pos[:2])
         rng = component_rng(seed, "sensors/sonar")
+        self.faults = SonarFaultInjector(sc.faults, seed, cfg.max_range_m)
+        self._ping_in_scan = 0  # the next ping's index in the scan under way
         if cfg.mode == "ideal":
             self.sonar: IdealSonar | ScanningSonar = IdealSonar(cfg.noise_std_m, cfg.max_range_m, rng)
             self.scan_period_s = cfg.ideal_period_s
@@ -150,13 +178,20 @@ class ObstacleSensing:
         """The scanning sonar's next ping (s); inf for the ideal sonar (it scans on steps)."""
         return self.sonar.next_ping_s if isinstance(self.sonar, ScanningSonar) else math.inf
 
-    def ideal_scan(self, t: float) -> list[Detection]:
-        """An ideal scan now, at t (s): every obstacle in range, true position plus noise."""
+    def ideal_scan(self, t: float) -> list[Detection] | None:
+        """An ideal scan now, at t (s): every obstacle in range, true position plus noise; None
+        when a fault keeps the scan from arriving (lost, or the head stuck)."""
         assert isinstance(self.sonar, IdealSonar)
         truth = self.tw.truth()
         found = self.sonar.scan((truth[0], truth[1]), self.tw.obstacle_states()[:, :2])
-        self.detections += len(found)
-        return [(float(x), float(y), t) for x, y in found.values()]
+        points = [(float(x), float(y)) for x, y in found.values()]
+        if self.faults.any:
+            kept = self.faults.ideal_scan(t, truth, self.sonar_offset_m, points)
+            if kept is None:
+                return None
+            points = kept
+        self.detections += len(points)
+        return [(x, y, t) for x, y in points]
 
     def pings_due(
         self, t: float, believed_pose: BelievedPose
@@ -169,8 +204,13 @@ class ObstacleSensing:
         """
         assert isinstance(self.sonar, ScanningSonar)
         placed, scans = [], []
+        faults = self.faults if self.faults.any else None
+        if faults is not None:
+            self.sonar.hold_head = faults.stuck_at(t)
         for ping in self.sonar.step(t):
             self.pings += 1
+            if faults is not None:
+                ping = self._faulty(ping, faults)
             bp = believed_pose(ping.t)
             if bp is not None:
                 p = bp[0]
@@ -186,6 +226,26 @@ class ObstacleSensing:
                 self.detections += len(found)
                 scans.append([(d.x, d.y, d.t) for d in found])
         return placed, scans
+
+    def _faulty(self, ping: Ping, faults: SonarFaultInjector) -> Ping:
+        """A scanning ping after the faults (a lost scan, the blind sector, clutter)."""
+        if self._ping_in_scan == 0:
+            faults.new_scan(self.sonar.params.pings_per_scan)
+        if self.sonar.hold_head:
+            faults.stuck += 1
+        index = self._ping_in_scan
+        self._ping_in_scan = 0 if ping.end_of_scan else index + 1
+        p = self.sonar.params
+        ranges, strength = faults.ping_echoes(
+            index, ping.angle_rad, ping.ranges_m, ping.strength, p.bin_m, p.rays_h * p.rays_v
+        )
+        if ranges is ping.ranges_m:
+            return ping
+        return dataclasses.replace(ping, ranges_m=ranges, strength=strength)
+
+    def fault_figures(self) -> dict:
+        """The sonar's faults that are on, and how often each fired (summary.json)."""
+        return self.faults.figures()
 
     def note_tracks(self, detections: list[Detection], ids: list[int]) -> None:
         """The track ids the vehicle gave a scan's detections: a new track whose first detection
