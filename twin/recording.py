@@ -724,6 +724,12 @@ class Recorder:
                 self._renderer.close()
                 self._renderer = None
             self.rec.disconnect()
+            # Rerun keeps every recording stream alive until such a sweep (rerun-io/rerun#2116):
+            # without it a worker that records run after run keeps 4 threads and 4 MB a run.
+            del self.rec
+            import rerun_bindings
+
+            rerun_bindings.flush_and_cleanup_orphaned_recordings()
 
 
 def rerun_cli() -> str | None:
