@@ -45,6 +45,7 @@ bench: $(VENV)/.installed
 	$(BIN)/python bench/bench_realistic.py
 	$(BIN)/python bench/bench_loop.py
 	$(BIN)/python bench/bench_recording.py
+	$(BIN)/python bench/bench_memory.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache build *.egg-info
