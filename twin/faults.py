@@ -138,10 +138,15 @@ class SonarFaultInjector:
     def stuck_at(self, t: float) -> bool:
         return in_window(t, self.cfg.stuck_window_s)
 
+    def _lost(self) -> bool:
+        """Whether the scan starting now is lost (one draw); counted."""
+        lost = self._miss is not None and self._miss.random() < self.cfg.miss_probability
+        self.scans_lost += lost
+        return lost
+
     def new_scan(self, pings_per_scan: int) -> None:
         """A scan starts: is it lost, and where does its clutter go (scanning sonar)."""
-        self.scan_lost = self._miss is not None and self._miss.random() < self.cfg.miss_probability
-        self.scans_lost += self.scan_lost
+        self.scan_lost = self._lost()
         self._clutter_at = {}
         if self._clutter is not None:
             rng = self._clutter
@@ -191,8 +196,7 @@ class SonarFaultInjector:
         if self.stuck_at(t):
             self.stuck += 1
             return None
-        if self._miss is not None and self._miss.random() < self.cfg.miss_probability:
-            self.scans_lost += 1
+        if self._lost():
             return None
         x, y, psi = (float(v) for v in vehicle[:3])
         c, s = math.cos(psi), math.sin(psi)
@@ -299,27 +303,28 @@ class ActuatorFaults:
             self.current_s += active(*w.current_step_window_s)
 
     def figures(self) -> dict:
-        f, w, out = self.fins, self.water, {}
+        """{"fins": {...}, "water": {...}}: the faults that are on in each group."""
+        f, w, fins, water = self.fins, self.water, {}, {}
         if f.stuck_fin != "none":
-            out["fin_stuck"] = {
+            fins["fin_stuck"] = {
                 "fin": f.stuck_fin,
                 "hz": f.stuck_hz,
                 "from_s": f.stuck_from_s,
                 "active_s": round(self.stuck_s, 6),
             }
         if f.thrust_gain < 1.0:
-            out["thrust_loss"] = {
+            fins["thrust_loss"] = {
                 "gain": f.thrust_gain,
                 "from_s": f.thrust_loss_from_s,
                 "active_s": round(self.loss_s, 6),
             }
         if any(w.current_step_mps):
-            out["current_step"] = {
+            water["current_step"] = {
                 "mps": list(w.current_step_mps),
                 "window_s": list(w.current_step_window_s),
                 "active_s": round(self.current_s, 6),
             }
-        return out
+        return {"fins": fins, "water": water}
 
 
 class SolverFaultInjector:

@@ -235,12 +235,10 @@ class ClosedLoop:
     def _fault_figures(self) -> dict:
         """summary.json's ``faults.injected``: each fault that is on, by group, and how often it
         fired (groups with none on are left out)."""
-        act = self.actuator_faults.figures()
         groups = {
             "camera": self.pose.fault_figures(),
             "sonar": self.obstacles.fault_figures(),
-            "fins": {k: v for k, v in act.items() if k != "current_step"},
-            "water": {k: v for k, v in act.items() if k == "current_step"},
+            **self.actuator_faults.figures(),  # fins, water
             "solver": self.solver_faults.figures(),
         }
         return {k: v for k, v in groups.items() if v}

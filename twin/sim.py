@@ -212,8 +212,6 @@ class Twin:
             ]
         self._f_u = 0.0
         self._f_r = 0.0
-        # mj_resetData zeroed the plugin's offset; the new Current has none.
-        self._current_offset = (0.0, 0.0)
         self._active_pairs: set[tuple[int, int]] = set()
         self._last_touch: dict[tuple[int, int], float] = {}
         self._contact_counts = {"obstacles": 0, "walls": 0}
@@ -263,7 +261,6 @@ class Twin:
         vx, vy = float(vx), float(vy)
         if not (math.isfinite(vx) and math.isfinite(vy)):
             raise ValueError(f"set_current_offset: vx = {vx}, vy = {vy}: must be finite")
-        self._current_offset = (vx, vy)
         # Twin.current is the truth in both modes; in python mode it is what FluidModel uses.
         self.current.set_offset(vx, vy)
         if self.native:
@@ -440,7 +437,7 @@ class Twin:
     def current_offset(self) -> tuple[float, float]:
         """The current offset (vx m/s, vy m/s), world frame, of :meth:`set_current_offset`;
         (0.0, 0.0) after :meth:`reset`."""
-        return self._current_offset
+        return self.current.offset  # reset makes a new Current; mj_resetData zeroes the plugin's
 
     def truth(self) -> np.ndarray:
         """True state [x m, y m, psi rad, u m/s, v m/s, r rad/s] (paper's convention)."""

@@ -499,7 +499,6 @@ def _cases(
     if not isinstance(cases_raw, list) or not all(isinstance(c, dict) for c in cases_raw):
         raise _fail(src, CASE_KEY, cases_raw, "must be an array of tables [[case]], each with a label")
     cases: dict[str, dict[str, Any]] = {}
-    where: dict[str, int] = {}
     for i, c in enumerate(cases_raw):
         key = f"{CASE_KEY}.{i}"
         label = c.get("label")
@@ -511,7 +510,8 @@ def _cases(
                 "every case needs a label of letters, digits, '.', '_' or '-' (at most 40)",
             )
         if label in cases:
-            raise _fail(src, f"{key}.label", label, f"labels must be unique; case.{where[label]} has it too")
+            first = list(cases).index(label)
+            raise _fail(src, f"{key}.label", label, f"labels must be unique; case.{first} has it too")
         keys = _flatten({k: v for k, v in c.items() if k != "label"})
         for k, v in keys.items():
             if k in fixed:
@@ -521,7 +521,6 @@ def _cases(
                     src, f"{key}.{k}", v, "is also a grid key; a key is either set by cases or a grid axis"
                 )
         cases[label] = keys
-        where[label] = i
     return cases
 
 
