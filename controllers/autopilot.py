@@ -174,14 +174,204 @@ class Command:
     tracks: dict[int, tuple[np.ndarray, np.ndarray, float]] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class Estimate:
+    """What the vehicle's estimators give at one control cycle: the planner's inputs.
+
+    ``pose_measured``: the last measured pose [x m, y m, psi rad]; ``pose_age_s``: t minus its
+    capture time (s); ``state``: the state the NMPC starts from [x, y, psi, u, v, r] (the
+    measured pose carried to t with the velocity estimate, or the measured pose itself without
+    the ESO); ``velocity`` [u m/s, v m/s, r rad/s] and ``disturbance`` [N, N, N m]: the ESO's
+    (differentiated pose and zero without it); ``obstacles`` (m, 5): the tracks the NMPC takes,
+    the nearest ``obstacle_slots`` in the order it takes them, each [x m, y m, vx m/s, vy m/s,
+    r_th m] at t (with ``use_prior`` off: the position at the last scan and zero velocity);
+    ``tracks``: every track {id: (position m, velocity m/s, r_th m)}.
+    """
+
+    pose_measured: np.ndarray
+    pose_age_s: float
+    state: np.ndarray
+    velocity: np.ndarray
+    disturbance: np.ndarray
+    obstacles: np.ndarray
+    tracks: dict[int, tuple[np.ndarray, np.ndarray, float]]
+
+
+def obstacle_horizon(obstacles: np.ndarray, n: int, ts: float, use_prior: bool) -> np.ndarray:
+    """Obstacle positions over the NMPC's horizon (m, n, 2) in m from Estimate.obstacles rows
+    [x, y, vx, vy, r_th]: p + k ts v for k = 1..n (eq. 17), the position held without the prior
+    (the same arithmetic as controllers.tracking.ObstacleTrack.predict_horizon)."""
+    now, vel = obstacles[:, 0:2], obstacles[:, 2:4]
+    if not use_prior:
+        return np.repeat(now[:, None, :], n, axis=1)
+    k = np.arange(1, n + 1, dtype=float)
+    return now[:, None, :] + (k * ts)[None, :, None] * vel[:, None, :]
+
+
+class Planner:
+    """The deciding half of the paper's autopilot: guidance along the path, the NMPC with its
+    faults, the fallback to the previous plan and the safe stops, and the fin allocation. It
+    works from an :class:`Estimate` only, so it can run on an environment's observation as well
+    (twin.env.AutopilotPolicy); :class:`Autopilot` pairs it with the estimators.
+
+    Args:
+        config, waypoints, desired_speed_mps, solve_faults: as :class:`Autopilot`'s.
+        health: where the fault counts go (default a new one).
+    """
+
+    def __init__(
+        self,
+        config: AutopilotConfig,
+        waypoints: Sequence[Sequence[float]],
+        desired_speed_mps: float,
+        solve_faults: SolveFaultSource | Callable[[float], SolveFault] | None = None,
+        health: Health | None = None,
+    ) -> None:
+        self.config = config
+        self.path = SplinePath(waypoints, extension_m=PATH_EXTENSION_M)
+        self.desired_speed_mps = float(desired_speed_mps)
+        self.ts_s = config.nmpc.ts_s
+        self.solve_faults = solve_faults
+        self.health = health if health is not None else Health()
+        self._nmpc: Nmpc | None = None
+        self._nmpc_limited: Nmpc | None = None
+        self.reset()
+
+    @property
+    def nmpc(self) -> Nmpc:
+        """The NMPC, built on first use (a solver build takes about 0.6 s: an environment whose
+        policy is not the NMPC never builds one)."""
+        if self._nmpc is None:
+            cfg = self.config
+            self._nmpc = Nmpc(cfg.nmpc, cfg.model, cfg.fins)
+            self._nmpc.reset()
+            limit = getattr(self.solve_faults, "max_iter", None)
+            # The solver a limited solve uses: the same problem, cut at the injected iteration limit.
+            if limit:
+                self._nmpc_limited = Nmpc(replace(cfg.nmpc, max_iter=int(limit)), cfg.model, cfg.fins)
+        return self._nmpc
+
+    def reset(self, solve_faults: SolveFaultSource | Callable[[float], SolveFault] | None = None) -> None:
+        """A new run: progress, plans, failure counts and the solver's warm start start over
+        (the solver itself is kept); ``solve_faults`` replaces the fault source when given (its
+        ``max_iter`` must be the same as the first source's)."""
+        if solve_faults is not None:
+            self.solve_faults = solve_faults
+        if self._nmpc is not None:
+            self._nmpc.reset()
+        self._s_est = 0.0
+        self._s_ref = 0.0
+        self._plan_moves = np.zeros((self.config.nmpc.moves, 2))  # the last plan solved in time
+        self._plan_age = 0  # cycles since it was made
+        self._failures = 0  # failed or late solves in a row
+        self._stopped = ""  # why the fins are stopped now ("" = they are not)
+
+    def _solve(
+        self,
+        fault: SolveFault,
+        x0: np.ndarray,
+        d_hat: np.ndarray,
+        tau: np.ndarray,
+        xref: np.ndarray,
+        now: np.ndarray,
+        pred: np.ndarray,
+        r_th: np.ndarray,
+    ) -> tuple[NmpcResult, float, bool]:
+        """One solve with its fault: the result, its duration (s) and whether it came after Ts."""
+        cfg = self.config
+        nmpc = self.nmpc
+        if fault.limited and self._nmpc_limited is not None:
+            nmpc = self._nmpc_limited
+            nmpc.warm_start = self.nmpc.warm_start  # the same warm start, cut at the limit
+        if fault.nan:
+            x0 = x0.copy()
+            x0[0] = math.nan
+        res = nmpc.solve(x0, d_hat, tau, xref, now, pred, r_th, cfg.use_prior)
+        if nmpc is not self.nmpc:
+            self.nmpc.warm_start = nmpc.warm_start
+        h = self.health
+        overrun = res.solve_time_s > self.ts_s
+        h.wall_overruns += overrun
+        late = fault.solve_s is not None or (cfg.enforce_wall_deadline and overrun)
+        solve_s = fault.solve_s if fault.solve_s is not None else res.solve_time_s
+        return res, solve_s, late
+
+    def _decide(self, pose_age_s: float, res: NmpcResult, late: bool) -> tuple[np.ndarray, bool, str]:
+        """The input to apply [f_u N, f_r N m], whether it is the previous plan's (a fallback),
+        and why the fins stop ("" = they run)."""
+        cfg, h = self.config, self.health
+        finite = bool(np.all(np.isfinite(res.u)))
+        h.non_finite_inputs += not finite
+        ok = bool(res.success) and finite
+        h.failed_solves += not ok
+        h.deadline_misses += late
+        if ok and not late:
+            self._plan_moves = res.moves.copy()
+            self._plan_age = 0
+            self._failures = 0
+            u, fallback = res.u, False
+        else:
+            # The previous plan's next input (held at its last move): what a real autopilot has
+            # at the deadline when no new plan has come.
+            self._failures += 1
+            self._plan_age += 1
+            u = self._plan_moves[min(self._plan_age, len(self._plan_moves) - 1)]
+            fallback = True
+            h.fallbacks += 1
+        stop = ""
+        if self._failures > cfg.max_failed_solves:
+            stop = "solver"
+        elif pose_age_s > cfg.pose_timeout_s:
+            stop = "pose"
+        if stop:
+            if self._stopped != stop:
+                if stop == "solver":
+                    h.safe_stops += 1
+                else:
+                    h.pose_timeouts += 1
+            if stop == "solver":
+                h.safe_stop_s += self.ts_s
+            else:
+                h.pose_lost_s += self.ts_s
+        self._stopped = stop
+        return u, fallback, stop
+
+    def plan(self, t: float, est: Estimate, tau: np.ndarray) -> tuple[tuple[float, float], Plan]:
+        """One decision at t (s) from the estimate and the wrench applied since the last cycle
+        ``tau`` [f_u N, f_r N m]: the fin frequencies [left, right] (Hz) and the plan."""
+        cfg = self.config
+        n, ts = cfg.nmpc.horizon, self.ts_s
+        x0, d_hat = est.state, est.disturbance
+        x_m, y_m, psi_m = x0[0], x0[1], x0[2]
+        u_ref = self.desired_speed_mps
+        self._s_est, _ = self.path.closest(x_m, y_m, s_hint=self._s_est)
+        self._s_ref = progress_target(self._s_est, self._s_ref, u_ref * ts, cfg.reference_lead_m)
+        ref3 = self.path.reference(self._s_ref, n + 1, u_ref * ts, psi_near=psi_m)
+        xref = horizon_reference(ref3, u_ref, ts, cfg.model, d_hat[1])
+        obs = est.obstacles
+        pred = obstacle_horizon(obs, n, ts, cfg.use_prior)
+        now, r_th = obs[:, 0:2], obs[:, 4]
+        fault = self.solve_faults(t) if self.solve_faults is not None else NO_FAULT
+        res, solve_s, late = self._solve(fault, x0, d_hat, tau, xref, now, pred, r_th)
+        u, fallback, stop = self._decide(est.pose_age_s, res, late)
+        freqs = (0.0, 0.0) if stop else cfg.fins.to_frequencies(*u)
+        plan = Plan(res.x_pred, pred, now, r_th, bool(res.success), res.status, solve_s, late, fallback, stop)
+        return freqs, plan
+
+
 class Autopilot:
     """The paper's stack: tanh ESOs, per-obstacle Kalman filters, spline guidance, the CasADi
     NMPC with the logistic collision cost, and the fin allocation.
+
+    The estimators are here (``on_pose``, ``on_scan``, :meth:`estimate`); the decision is the
+    :class:`Planner`'s. ``control`` is one whole cycle; a learning environment (twin.env) uses
+    :meth:`estimate` and :meth:`apply` with a policy of its own in between.
 
     Args:
         config: the resolved ``[controller]`` settings.
         waypoints: the planner's [x, y] points (m, world frame).
         desired_speed_mps: the surge speed along the path (m/s).
+        solve_faults: what the solver's faults are at each solve (twin/faults.py), default none.
     """
 
     def __init__(
@@ -192,11 +382,12 @@ class Autopilot:
         solve_faults: SolveFaultSource | Callable[[float], SolveFault] | None = None,
     ) -> None:
         self.config = config
-        self.path = SplinePath(waypoints, extension_m=PATH_EXTENSION_M)
-        self.desired_speed_mps = float(desired_speed_mps)
+        self.health = Health()
+        self.planner = Planner(config, waypoints, desired_speed_mps, solve_faults, self.health)
+        self.path = self.planner.path
+        self.desired_speed_mps = self.planner.desired_speed_mps
         self.eso = ExtendedStateObserver(config.model, config.eso_gains)
         self.tracker = ObstacleTracker(config.tracking)
-        self.nmpc = Nmpc(config.nmpc, config.model, config.fins)
         self.ts_s = config.nmpc.ts_s
         self.initialised = False  # a first pose has come
         self.t_eso = 0.0  # the time the ESO state refers to: the last frame's capture time
@@ -208,21 +399,17 @@ class Autopilot:
         self._freqs = (0.0, 0.0)
         self._last_ctrl_pose: tuple[np.ndarray, float] | None = None  # last new pose a cycle saw
         self._diff_vel = np.zeros(3)  # the differentiated-pose velocity (no ESO)
-        self._s_est = 0.0
-        self._s_ref = 0.0
-        self.nmpc.reset()
-        self.solve_faults = solve_faults
-        limit = getattr(solve_faults, "max_iter", None)
-        # The solver a limited solve uses: the same problem, cut at the injected iteration limit.
-        self._nmpc_limited = (
-            Nmpc(replace(config.nmpc, max_iter=int(limit)), config.model, config.fins) if limit else None
-        )
-        self.health = Health()
-        self._plan_moves = np.zeros((config.nmpc.moves, 2))  # the last plan solved in time
-        self._plan_age = 0  # cycles since it was made
-        self._failures = 0  # failed or late solves in a row
-        self._stopped = ""  # why the fins are stopped now ("" = they are not)
         self._pose_seen = -math.inf  # the capture time of the newest pose the last cycle had
+
+    @property
+    def nmpc(self) -> Nmpc:
+        """The planner's NMPC."""
+        return self.planner.nmpc
+
+    @property
+    def fin_hz(self) -> tuple[float, float]:
+        """The fin frequencies [left, right] (Hz) commanded last."""
+        return self._freqs
 
     # ------------------------------------------------------------------------------ camera
     def _segments(self, a: float, b: float) -> list[tuple[float, float, float]]:
@@ -293,103 +480,35 @@ class Autopilot:
         return ids
 
     # ----------------------------------------------------------------------------- control
-    def _nmpc_obstacles(self, xy: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The tracks the NMPC sees (the nearest ``obstacle_slots``): horizon positions (m, Np, 2),
-        current positions (m, 2) and r_th (m,)."""
-        n = self.config.nmpc.horizon
+    def _nmpc_obstacles(self, xy: np.ndarray) -> np.ndarray:
+        """The tracks the NMPC sees, the nearest ``obstacle_slots``: rows [x, y, vx, vy, r_th]
+        (m, m/s, m), in ascending id order unless some were left out (then nearest first)."""
         ids = sorted(self.tracker.tracks)
         if not ids:
-            return np.zeros((0, n, 2)), np.zeros((0, 2)), np.zeros(0)
-        pred, now, r_th = self.tracker.horizon(n, ts, self.config.use_prior)
-        if not self.config.use_prior:
+            return np.zeros((0, 5))
+        tracks = [self.tracker.tracks[i] for i in ids]
+        if self.config.use_prior:
+            now = np.array([tr.position for tr in tracks])
+            vel = np.array([tr.velocity for tr in tracks])
+        else:
             now = np.array([self.held[i] for i in ids])
-            pred = np.repeat(now[:, None, :], n, axis=1)
+            vel = np.zeros_like(now)
+        rows = np.column_stack([now, vel, [tr.r_th for tr in tracks]])
         if len(ids) > self.config.obstacle_slots:
             keep = np.argsort(np.hypot(now[:, 0] - xy[0], now[:, 1] - xy[1]))[: self.config.obstacle_slots]
-            pred, now, r_th = pred[keep], now[keep], r_th[keep]
-        return pred, now, r_th
+            rows = rows[keep]
+        return rows
 
-    def _solve(
-        self,
-        fault: SolveFault,
-        x0: np.ndarray,
-        d_hat: np.ndarray,
-        xref: np.ndarray,
-        now: np.ndarray,
-        pred: np.ndarray,
-        r_th: np.ndarray,
-    ) -> tuple[NmpcResult, float, bool]:
-        """One solve with its fault: the result, its duration (s) and whether it came after Ts."""
+    def estimate(self, t: float) -> Estimate | None:
+        """The estimation half of one control cycle at t (s): the believed state, the
+        disturbance and the obstacles for the planner; None before the first pose. Call it once
+        a cycle (it counts coasting cycles and moves the tracks' filters to t)."""
+        if not self.initialised:
+            return None
         cfg = self.config
-        nmpc = self.nmpc
-        if fault.limited and self._nmpc_limited is not None:
-            nmpc = self._nmpc_limited
-            nmpc.warm_start = self.nmpc.warm_start  # the same warm start, cut at the limit
-        if fault.nan:
-            x0 = x0.copy()
-            x0[0] = math.nan
-        res = nmpc.solve(x0, d_hat, self._tau, xref, now, pred, r_th, cfg.use_prior)
-        if nmpc is not self.nmpc:
-            self.nmpc.warm_start = nmpc.warm_start
-        h = self.health
-        overrun = res.solve_time_s > self.ts_s
-        h.wall_overruns += overrun
-        late = fault.solve_s is not None or (cfg.enforce_wall_deadline and overrun)
-        solve_s = fault.solve_s if fault.solve_s is not None else res.solve_time_s
-        return res, solve_s, late
-
-    def _decide(self, t: float, res: NmpcResult, late: bool) -> tuple[np.ndarray, bool, str]:
-        """The input to apply [f_u N, f_r N m], whether it is the previous plan's (a fallback),
-        and why the fins stop ("" = they run)."""
-        cfg, h = self.config, self.health
-        finite = bool(np.all(np.isfinite(res.u)))
-        h.non_finite_inputs += not finite
-        ok = bool(res.success) and finite
-        h.failed_solves += not ok
-        h.deadline_misses += late
-        if ok and not late:
-            self._plan_moves = res.moves.copy()
-            self._plan_age = 0
-            self._failures = 0
-            u, fallback = res.u, False
-        else:
-            # The previous plan's next input (held at its last move): what a real autopilot has
-            # at the deadline when no new plan has come.
-            self._failures += 1
-            self._plan_age += 1
-            u = self._plan_moves[min(self._plan_age, len(self._plan_moves) - 1)]
-            fallback = True
-            h.fallbacks += 1
-        stop = ""
-        if self._failures > cfg.max_failed_solves:
-            stop = "solver"
-        elif t - self.t_measured > cfg.pose_timeout_s:
-            stop = "pose"
-        if stop:
-            if self._stopped != stop:
-                if stop == "solver":
-                    h.safe_stops += 1
-                else:
-                    h.pose_timeouts += 1
-            if stop == "solver":
-                h.safe_stop_s += self.ts_s
-            else:
-                h.pose_lost_s += self.ts_s
-        self._stopped = stop
-        return u, fallback, stop
-
-    def control(self, t: float) -> Command:
-        """One control cycle at t (s): the state estimate, the path reference, the NMPC, the fin
-        frequencies. Before the first pose the fins stay off."""
-        cfg = self.config
-        n = cfg.nmpc.horizon
-        ts = self.ts_s
-        if not self.initialised:  # no pose yet: the fins stay off
-            plan = Plan(obstacles_pred=np.zeros((0, n, 2)), status="no pose")
-            return Command(self._freqs, (float(self._tau[0]), float(self._tau[1])), plan)
         meas = self.last_pose
         if self.t_measured <= self._pose_seen:
-            self.health.coasting_s += ts  # no new pose since the last cycle: the ESO's model only
+            self.health.coasting_s += self.ts_s  # no new pose since the last cycle: the ESO's model only
         self._pose_seen = self.t_measured
         if cfg.use_eso:
             est, vel = self.believed_pose(t)  # type: ignore[misc]
@@ -410,31 +529,43 @@ class Autopilot:
             d_hat = np.zeros(3)
         if self._last_ctrl_pose is None or self.t_measured > self._last_ctrl_pose[1]:
             self._last_ctrl_pose = (meas.copy(), self.t_measured)
-        x0 = np.array([x_m, y_m, psi_m, *vel])
-        u_ref = self.desired_speed_mps
-        self._s_est, _ = self.path.closest(x_m, y_m, s_hint=self._s_est)
-        self._s_ref = progress_target(self._s_est, self._s_ref, u_ref * ts, cfg.reference_lead_m)
-        ref3 = self.path.reference(self._s_ref, n + 1, u_ref * ts, psi_near=psi_m)
-        xref = horizon_reference(ref3, u_ref, ts, cfg.model, d_hat[1])
         self.tracker.predict(t)
-        pred, now, r_th = self._nmpc_obstacles(np.array([x_m, y_m]), ts)
-        fault = self.solve_faults(t) if self.solve_faults is not None else NO_FAULT
-        res, solve_s, late = self._solve(fault, x0, d_hat, xref, now, pred, r_th)
-        u, fallback, stop = self._decide(t, res, late)
-        self._freqs = (0.0, 0.0) if stop else cfg.fins.to_frequencies(*u)
-        self._tau = np.array(cfg.fins.to_wrench(*self._freqs))
-        self._inputs.append((float(t), (float(self._tau[0]), float(self._tau[1]))))
-        plan = Plan(res.x_pred, pred, now, r_th, bool(res.success), res.status, solve_s, late, fallback, stop)
         tracks = {
             oid: (tr.position.copy(), tr.velocity.copy(), float(tr.r_th))
             for oid, tr in self.tracker.tracks.items()
         }
+        return Estimate(
+            pose_measured=meas.copy(),
+            pose_age_s=t - self.t_measured,
+            state=np.array([x_m, y_m, psi_m, *vel]),
+            velocity=np.array(vel, dtype=float),
+            disturbance=np.array(d_hat, dtype=float),
+            obstacles=self._nmpc_obstacles(np.array([x_m, y_m])),
+            tracks=tracks,
+        )
+
+    def apply(self, t: float, fin_hz: tuple[float, float]) -> None:
+        """The fin frequencies [left, right] (Hz) commanded at t (s), whoever decided them: the
+        ESO integrates the wrench they give from t on."""
+        self._freqs = (float(fin_hz[0]), float(fin_hz[1]))
+        self._tau = np.array(self.config.fins.to_wrench(*self._freqs))
+        self._inputs.append((float(t), (float(self._tau[0]), float(self._tau[1]))))
+
+    def control(self, t: float) -> Command:
+        """One control cycle at t (s): the state estimate, the path reference, the NMPC, the fin
+        frequencies. Before the first pose the fins stay off."""
+        est = self.estimate(t)
+        if est is None:  # no pose yet: the fins stay off
+            plan = Plan(obstacles_pred=np.zeros((0, self.config.nmpc.horizon, 2)), status="no pose")
+            return Command(self._freqs, (float(self._tau[0]), float(self._tau[1])), plan)
+        freqs, plan = self.planner.plan(t, est, self._tau)
+        self.apply(t, freqs)
         return Command(
             self._freqs,
             (float(self._tau[0]), float(self._tau[1])),
             plan,
-            meas.copy(),
-            np.array(vel, dtype=float),
-            np.array(d_hat, dtype=float),
-            tracks,
+            est.pose_measured,
+            est.velocity,
+            est.disturbance,
+            est.tracks,
         )
