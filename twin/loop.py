@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -63,6 +63,21 @@ class Controller(Protocol):
     def on_scan(self, t: float, detections: list[tuple[float, float, float]]) -> list[int]: ...
 
     def control(self, t: float) -> Command: ...
+
+
+@dataclass(frozen=True)
+class Tick:
+    """A control cycle of :meth:`ClosedLoop.episode`, before the controller decides: its time t
+    (s), the true state [x, y, psi, u, v, r], the true path progress s (m) and cross-track
+    error (m), whether the vehicle is at the goal (the run ends after this cycle) and whether
+    this is the duration's last cycle."""
+
+    t: float
+    truth: np.ndarray
+    s: float
+    cross_track_m: float
+    at_goal: bool
+    last: bool
 
 
 @dataclass
@@ -213,6 +228,7 @@ class ClosedLoop:
             )
         )
         self._ran = False
+        self.monitor = SafetyMonitor(sc.vehicle.radius_m, tuple(o.safety_radius_m for o in sc.obstacles))
         self.pose = PoseSensing(sc, self.tw, self.seed)
         self.obstacles = ObstacleSensing(sc, self.tw, self.seed)
 
@@ -224,11 +240,32 @@ class ClosedLoop:
         pings, frames and every control cycle.
         A physics divergence (twin.sim.PhysicsDiverged) ends the run early with a normal result:
         summary status "diverged" (never a success), the time series up to it."""
+        ctl = self.controller
+        steps = self.episode(progress, recorder)
+        try:
+            tick = next(steps)
+            while True:
+                tick = steps.send(ctl.control(tick.t))
+        except StopIteration as end:
+            return end.value
+        finally:
+            steps.close()
+
+    def episode(
+        self, progress: Callable[[float, float], None] | None = None, recorder: Recorder | None = None
+    ) -> Generator[Tick, Command, RunResult]:
+        """The run of :meth:`run`, one control cycle at a time: it yields a :class:`Tick` at each
+        cycle, after the cycle's sensor events (so the controller has what it will decide on),
+        and takes the cycle's :class:`Command` by ``send``; the fins hold it until the next
+        cycle. It returns the run's result (``StopIteration.value``) after the goal's cycle,
+        the duration's last or a divergence. ``controller.control`` is never called here: the
+        caller decides (twin.env puts a policy there); the controller's ``on_pose``,
+        ``believed_pose`` and ``on_scan`` get the measurements as in ``run``."""
         if self._ran:
             raise RuntimeError("a ClosedLoop runs once: make a new one for another run")
         self._ran = True
         try:
-            return self._run(progress, recorder)
+            return (yield from self._run(progress, recorder))
         finally:
             self.pose.close()
 
@@ -252,7 +289,9 @@ class ClosedLoop:
                 best, best_d = oid, d
         return tracks[best] if best is not None else None
 
-    def _run(self, progress: Callable[[float, float], None] | None, recorder: Recorder | None) -> RunResult:
+    def _run(
+        self, progress: Callable[[float, float], None] | None, recorder: Recorder | None
+    ) -> Generator[Tick, Command, RunResult]:
         sc, tw, ctl = self.sc, self.tw, self.controller
         dt = sc.physics.timestep_s
         n_ctrl = max(1, round(sc.controller.ts_s / dt))
@@ -261,7 +300,7 @@ class ClosedLoop:
         n_scan = self.obstacles.scan_steps  # the ideal sonar's scans; 0 for the scanning sonar
         n_total = round(sc.scenario.duration_s / dt)
         n_obs = len(sc.obstacles)
-        monitor = SafetyMonitor(sc.vehicle.radius_m, tuple(o.safety_radius_m for o in sc.obstacles))
+        monitor = self.monitor
         pose, sonar = self.pose, self.obstacles
 
         rows: list[list[float]] = []
@@ -342,7 +381,10 @@ class ClosedLoop:
             if recorder is not None and recorder.frame_due(t):
                 recorder.frame(t, tw.data)
             if k % n_ctrl == 0:
-                cmd = ctl.control(t)
+                # --- the truth, for the metrics
+                s_true, e_true = self.path.closest(truth[0], truth[1], s_hint=s_true)
+                at_goal = self.path.reached_end(truth[0], truth[1], s_true, sc.path.goal_tolerance_m)
+                cmd = yield Tick(t, truth, s_true, e_true, at_goal, k >= n_total)
                 plan = cmd.plan
                 fin_hz = cmd.fin_hz
                 set_fins(t)  # held until the next cycle
@@ -353,8 +395,6 @@ class ClosedLoop:
                     solve_ms.append((plan.solve_time_s or 0.0) * 1000.0)
                     failures += not plan.solved
 
-                # --- the truth, for the metrics
-                s_true, e_true = self.path.closest(truth[0], truth[1], s_hint=s_true)
                 cross.append(abs(e_true))
                 travelled += math.hypot(truth[0] - prev_xy[0], truth[1] - prev_xy[1])
                 prev_xy = (truth[0], truth[1])
@@ -377,7 +417,7 @@ class ClosedLoop:
                     recorder.control(
                         dict(zip(columns, row, strict=True)), tw.data, plan.x_pred, plan.obstacles_pred, radii
                     )
-                if self.path.reached_end(truth[0], truth[1], s_true, sc.path.goal_tolerance_m):
+                if at_goal:
                     reached = True
                     break
             if progress is not None and t >= next_progress:
