@@ -411,6 +411,11 @@ class Autopilot:
         """The fin frequencies [left, right] (Hz) commanded last."""
         return self._freqs
 
+    @property
+    def wrench(self) -> tuple[float, float]:
+        """The wrench they give [f_u N, f_r N m] (the autopilot's fin map)."""
+        return (float(self._tau[0]), float(self._tau[1]))
+
     # ------------------------------------------------------------------------------ camera
     def _segments(self, a: float, b: float) -> list[tuple[float, float, float]]:
         """(f_u, f_r, duration) pieces of the applied input over [a, b] (s); forgets older inputs."""
@@ -557,12 +562,12 @@ class Autopilot:
         est = self.estimate(t)
         if est is None:  # no pose yet: the fins stay off
             plan = Plan(obstacles_pred=np.zeros((0, self.config.nmpc.horizon, 2)), status="no pose")
-            return Command(self._freqs, (float(self._tau[0]), float(self._tau[1])), plan)
+            return Command(self._freqs, self.wrench, plan)
         freqs, plan = self.planner.plan(t, est, self._tau)
         self.apply(t, freqs)
         return Command(
             self._freqs,
-            (float(self._tau[0]), float(self._tau[1])),
+            self.wrench,
             plan,
             est.pose_measured,
             est.velocity,

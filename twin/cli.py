@@ -4,11 +4,14 @@
     twin drive SCENARIO.toml [--seconds S] [--fins LEFT RIGHT] [--seed N] [--set key=value ...]
     twin study STUDY.toml [--out DIR] [--workers N] [--seeds N] [--ray [ADDRESS]] [--record]
     twin plot DIR
+    twin bench-env SCENARIO.toml [--episodes N] [--first-seed S] [--policy NAME] [--set key=value ...]
 
 ``run`` runs the paper's closed loop headless and writes DIR/summary.json,
 DIR/timeseries.csv and DIR/recording.rrd (Rerun; ``--no-record`` skips it,
-``--connect`` streams it live to a viewer). ``drive`` is an open-loop drive: it holds the given fin
-frequencies and prints where the vehicle went. Exit codes: 0 after a completed
+``--connect`` streams it live to a viewer). ``bench-env`` scores the learning environment's
+baseline policies (twin/env.py: the paper's autopilot and a random one) over N seeds.
+``drive`` is an open-loop drive: it holds the given fin frequencies and prints where the
+vehicle went. Exit codes: 0 after a completed
 run whatever its outcome, 2 bad input (one line), 1 internal error.
 """
 
@@ -270,6 +273,30 @@ def _cmd_study(args: argparse.Namespace) -> int:
     return 1 if outcome.lost else 0
 
 
+def _cmd_bench_env(args: argparse.Namespace) -> int:
+    from twin import env as twin_env
+
+    sets = _parse_sets(args.set)
+    gym_env = twin_env.GymEnv(args.scenario, overrides=sets)  # a scenario error: exit 2, one line
+    seeds = range(args.first_seed, args.first_seed + args.episodes)
+    if seeds[-1] > SEED_MAX:
+        raise ScenarioError(
+            f"--first-seed {args.first_seed} --episodes {args.episodes}: seeds beyond {SEED_MAX}"
+        )
+    policies = twin_env.POLICIES if args.policy == "all" else (args.policy,)
+    print(
+        f"scenario {gym_env.task.scenario.scenario.name}: {args.episodes} episodes a policy, "
+        f"seeds {seeds[0]}-{seeds[-1]}, Ts {gym_env.task.ts_s:g} s",
+        flush=True,
+    )
+    try:
+        scores = [twin_env.evaluate(gym_env, p, seeds) for p in policies]
+    finally:
+        gym_env.close()
+    print(twin_env.score_table(scores))
+    return 0
+
+
 def _cmd_plot(args: argparse.Namespace) -> int:
     from twin.plot import cmd_plot
 
@@ -358,6 +385,29 @@ def build_parser() -> argparse.ArgumentParser:
     plot = sub.add_parser("plot", help="the paper's figures from one run's timeseries.csv")
     plot.add_argument("dir", help="a run's output directory (twin run --out, or a study's runs/<run id>)")
     plot.set_defaults(func=_cmd_plot)
+    bench = sub.add_parser("bench-env", help="score the learning environment's baseline policies")
+    bench.add_argument("scenario", help="scenario TOML file")
+    bench.add_argument(
+        "--episodes",
+        type=seeds_flag,
+        default=10,
+        metavar="N",
+        help="episodes a policy, 1-100000 (default 10)",
+    )
+    bench.add_argument(
+        "--first-seed",
+        type=seed_flag,
+        default=1000,
+        metavar="S",
+        help="the first episode's seed (default 1000)",
+    )
+    bench.add_argument(
+        "--policy", choices=("all", "autopilot", "random"), default="all", help="which policy (default all)"
+    )
+    bench.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key"
+    )
+    bench.set_defaults(func=_cmd_bench_env)
     return parser
 
 

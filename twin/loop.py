@@ -253,12 +253,13 @@ class ClosedLoop:
 
     def episode(
         self, progress: Callable[[float, float], None] | None = None, recorder: Recorder | None = None
-    ) -> Generator[Tick, Command, RunResult]:
+    ) -> Generator[Tick, Command | None, RunResult]:
         """The run of :meth:`run`, one control cycle at a time: it yields a :class:`Tick` at each
         cycle, after the cycle's sensor events (so the controller has what it will decide on),
         and takes the cycle's :class:`Command` by ``send``; the fins hold it until the next
         cycle. It returns the run's result (``StopIteration.value``) after the goal's cycle,
-        the duration's last or a divergence. ``controller.control`` is never called here: the
+        the duration's last or a divergence; ``send(None)`` ends the run at once (summary
+        status "stopped", the cycle not logged). ``controller.control`` is never called here: the
         caller decides (twin.env puts a policy there); the controller's ``on_pose``,
         ``believed_pose`` and ``on_scan`` get the measurements as in ``run``."""
         if self._ran:
@@ -291,7 +292,7 @@ class ClosedLoop:
 
     def _run(
         self, progress: Callable[[float, float], None] | None, recorder: Recorder | None
-    ) -> Generator[Tick, Command, RunResult]:
+    ) -> Generator[Tick, Command | None, RunResult]:
         sc, tw, ctl = self.sc, self.tw, self.controller
         dt = sc.physics.timestep_s
         n_ctrl = max(1, round(sc.controller.ts_s / dt))
@@ -312,6 +313,7 @@ class ClosedLoop:
         prev_xy = tuple(tw.truth()[:2])
         reached = False
         diverged: PhysicsDiverged | None = None
+        stopped = False
         last_clear = np.full(n_obs, np.nan)
         columns = timeseries_columns(n_obs)
         schedule = [(e.t_s, e.joints()) for e in sc.manipulator.schedule]
@@ -385,6 +387,9 @@ class ClosedLoop:
                 s_true, e_true = self.path.closest(truth[0], truth[1], s_hint=s_true)
                 at_goal = self.path.reached_end(truth[0], truth[1], s_true, sc.path.goal_tolerance_m)
                 cmd = yield Tick(t, truth, s_true, e_true, at_goal, k >= n_total)
+                if cmd is None:  # the caller ends the run here (twin.env: an episode cut short)
+                    stopped = True
+                    break
                 plan = cmd.plan
                 fin_hz = cmd.fin_hz
                 set_fins(t)  # held until the next cycle
@@ -458,7 +463,7 @@ class ClosedLoop:
         summary = {
             "success": bool(reached and monitor.collisions == 0),
             "reached_goal": bool(reached),
-            "status": "completed" if diverged is None else "diverged",
+            "status": "diverged" if diverged is not None else "stopped" if stopped else "completed",
             "diverged_at_s": None if diverged is None else float(diverged.time_s),
             "divergence": None if diverged is None else diverged.reason,
             "collisions": int(monitor.collisions),

@@ -21,6 +21,7 @@ class SafetyMonitor:
     safety_radii_m: tuple[float, ...]
     collisions: int = 0
     min_clearance_m: float = math.inf
+    violation_samples: int = 0  # samples inside at least one obstacle's safety circle
     _inside: list[bool] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -37,6 +38,7 @@ class SafetyMonitor:
                 self.collisions += 1
             self._inside[i] = inside
             self.min_clearance_m = min(self.min_clearance_m, c)
+        self.violation_samples += bool(np.any(clear < 0.0))
         return clear
 
 
