@@ -132,7 +132,8 @@ def test_autopilot_policy_is_twin_run_to_the_bit(overrides):
 
 def test_observation_is_the_instruments_not_the_truth():
     """A camera blackout: the measured pose freezes and its age grows by Ts a step, while the
-    privileged truth moves on; outside it, the pose is the camera's (within its noise)."""
+    privileged truth moves on; outside it, the pose is the camera's (within its noise), and the
+    body-frame track is the world-frame one seen from the vehicle (the vehicle turning)."""
     env = te.GymEnv(
         LINE,
         privileged=True,
@@ -146,11 +147,19 @@ def test_observation_is_the_instruments_not_the_truth():
     assert "truth" not in plain.observation_space.spaces and "truth" in env.observation_space.spaces
     obs, _ = env.reset(seed=2)
     ts = env.task.ts_s
-    seen = []
+    seen, rel_err = [], []
     done = False
     while not done:
-        obs, _, term, trunc, info = env.step(np.array([14.0, 14.0]))
+        obs, _, term, trunc, info = env.step(np.array([14.0, 6.0]))  # turning: psi to -1.6 rad
         seen.append((info["t"], obs["pose"].copy(), float(obs["pose_age"][0]), obs["truth"][:2].copy()))
+        if obs["obstacles_valid"][0] and obs["pose_age"][0] < 0.1:
+            # the track relative to the vehicle, in its body frame, against the truth's
+            x, y, psi = obs["truth"][:3]
+            c, s = np.cos(psi), np.sin(psi)
+            d = obs["truth_obstacles"][0, :2] - (x, y)
+            body = np.hypot(*(obs["obstacles_body"][0, :2] - (c * d[0] + s * d[1], -s * d[0] + c * d[1])))
+            world = np.hypot(*(obs["obstacles"][0, :2] - obs["truth_obstacles"][0, :2]))
+            rel_err.append(body - world)  # the frame adds nothing to the track's own error
         done = term or trunc
     inside = [x for x in seen if 3.1 <= x[0] < 4.95]  # frames from 3 s on are lost, to 5 s
     assert len(inside) >= 7
@@ -161,6 +170,7 @@ def test_observation_is_the_instruments_not_the_truth():
     outside = [x for x in seen if x[0] < 2.9 or x[0] > 5.5]
     err = [np.hypot(*(x[1][:2] - x[3])) for x in outside]
     assert max(err) < 0.15  # the last frame's pose, up to Ts + latency of motion at ~0.3 m/s
+    assert len(rel_err) > 10 and max(rel_err) < 0.02
     env.close()
     plain.close()
 

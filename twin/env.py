@@ -18,7 +18,8 @@ are held over one control period Ts.
   [u, v, r] and ``disturbance`` [N, N, N m] (the ESO's); ``fins`` the last commanded fin
   frequencies (Hz); ``obstacles`` (K, 5) the tracks [x m, y m, vx m/s, vy m/s, r_th m] the NMPC
   would take (world frame, the nearest K = the autopilot's obstacle slots), ``obstacles_body``
-  (K, 4) the same relative to the believed pose in its body frame [dx, dy, dvx, dvy],
+  (K, 4) the same relative to the vehicle, in the believed pose's body frame [dx, dy, dvx,
+  dvy] (obstacle minus vehicle),
   ``obstacles_valid`` (K,) 1 for a track; ``path_ahead`` (P, 2) points of the path ahead of
   the believed pose in its body frame (m). With ``privileged=True``, ``truth`` [x, y, psi, u,
   v, r] and ``truth_obstacles`` (n, 4) [x, y, vx, vy] are added (the simulator's truth).
@@ -402,7 +403,8 @@ class UbvmsTask(control.Task):
             if m:
                 rel = est.obstacles[:, 0:2] - xy
                 obs["obstacles_body"][:m, 0:2] = rel @ rot.T
-                obs["obstacles_body"][:m, 2:4] = (est.obstacles[:, 2:4]) @ rot.T
+                # relative velocity: the obstacle's minus the vehicle's, both in the body frame
+                obs["obstacles_body"][:m, 2:4] = est.obstacles[:, 2:4] @ rot.T - est.velocity[:2]
             ep.path_s, _ = self.path.closest(float(xy[0]), float(xy[1]), s_hint=ep.path_s)
             s0 = ep.path_s
             ahead = np.array([self.path.point(s0 + (i + 1) * PATH_SPACING_M)[:2] for i in range(PATH_POINTS)])
@@ -650,8 +652,9 @@ class GymEnv(gymnasium.Env):
         return self.dm.physics.render()
 
     def close(self) -> None:
-        """End the episode's run."""
+        """End the episode's run and free the physics' rendering contexts (idempotent)."""
         self.task.close_episode()
+        self.dm.physics.free()
 
 
 def gym_id(scenario_path: str | Path) -> str:
