@@ -137,3 +137,57 @@ def test_memory_files_threads_and_gl_contexts_stay_flat_over_consecutive_runs(tm
     grown = {k: alive[k] - alive0[k] for k in alive if alive[k] > alive0[k]}
     assert not grown, f"left alive by {WARMUP + MEASURED} runs: {grown}"
     assert len(list((out / "runs").iterdir())) == WARMUP + MEASURED
+
+
+def _dm_contexts() -> int:
+    """dm_control's EGL contexts not destroyed (physics.render()'s; twin.env.TwinPhysics)."""
+    from dm_control._render import base
+
+    # type(), not isinstance(): gc's list holds dead weak proxies, which isinstance trips on.
+    return sum(
+        issubclass(type(o), base.ContextBase) and getattr(o, "_context", None) is not None
+        for o in gc.get_objects()
+    )
+
+
+def test_learning_environment_episodes_leave_nothing_behind() -> None:
+    """Episode after episode in one GymEnv (twin/env.py), each a new world and rendered camera,
+    with dm_control's own render context for ``render()``: with the collector off, nothing a
+    past episode made stays alive (the task keeps only the current episode's). The RSS, measured
+    over 40 such episodes with the collector on, rises over the first ~14 (allocator and caches)
+    and then stays at 548-549 MB to the 40th (README "Long runs")."""
+    import numpy as np
+
+    import twin.env as te
+
+    env = te.GymEnv(
+        SCENARIO,
+        render_mode="rgb_array",
+        overrides={"scenario.duration_s": SECONDS, "sensors.sonar.mode": "scanning"},
+    )
+
+    def episode(seed: int) -> None:
+        env.reset(seed=seed)
+        done = False
+        while not done:
+            _, _, term, trunc, _ = env.step(np.array([10.0, 10.0]))
+            done = term or trunc
+        assert env.render().shape[2] == 3
+
+    gc.collect()
+    gc.disable()
+    try:
+        for seed in range(2):
+            episode(seed)
+        alive0, ctx0 = _alive(), _dm_contexts()
+        for seed in range(2, 6):
+            episode(seed)
+        alive, ctx = _alive(), _dm_contexts()
+    finally:
+        gc.enable()
+        env.close()
+    grown = {k: alive[k] - alive0[k] for k in alive if alive[k] > alive0[k]}
+    assert not grown, f"left alive by 4 episodes (the collector off): {grown}"
+    assert ctx <= ctx0 == 1, f"dm_control render contexts: {ctx0} after 2 episodes, {ctx} after 4 more"
+    gc.collect()
+    assert _dm_contexts() == 0, "GymEnv.close() left a render context"
