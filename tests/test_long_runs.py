@@ -154,8 +154,8 @@ def test_learning_environment_episodes_leave_nothing_behind() -> None:
     """Episode after episode in one GymEnv (twin/env.py), each a new world and rendered camera,
     with dm_control's own render context for ``render()``: with the collector off, nothing a
     past episode made stays alive (the task keeps only the current episode's). The RSS, measured
-    over 40 such episodes with the collector on, rises over the first ~14 (allocator and caches)
-    and then stays at 548-549 MB to the 40th (README "Long runs")."""
+    over 40 such episodes with the collector on, rises to 545-548 MB by the 17th to 30th
+    (allocator and caches) and then stays within 545-549 MB to the 40th (README "Long runs")."""
     import numpy as np
 
     import twin.env as te
