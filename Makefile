@@ -35,7 +35,8 @@ lint: $(VENV)/.installed-test
 	$(BIN)/ruff format --check .
 
 # The performance figures of the README, each side by side with its reference in one process:
-# NMPC solvers, physics paths, closed-loop real-time factors, Table 2's wall time, Nc = 1/5/25.
+# NMPC solvers, physics paths, closed-loop real-time factors, Table 2's wall time, Nc = 1/5/25,
+# memory over many runs, the learning environment's steps/s beside twin run.
 bench: $(VENV)/.installed
 	$(BIN)/python bench/bench_nmpc.py
 	$(BIN)/python bench/bench_physics.py
@@ -46,6 +47,7 @@ bench: $(VENV)/.installed
 	$(BIN)/python bench/bench_loop.py
 	$(BIN)/python bench/bench_recording.py
 	$(BIN)/python bench/bench_memory.py
+	$(BIN)/python bench/bench_env.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache build *.egg-info
