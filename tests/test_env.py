@@ -47,6 +47,10 @@ def test_gymnasium_check_env_on_a_registered_scenario():
     env = gymnasium.make("ubvms/pool_line-v0", render_mode="rgb_array", overrides=SHORT)
     check_env(env.unwrapped, skip_render_check=False)
     env.close()
+    # Gymnasium 1.x loads no plugins: in a fresh process the module prefix imports twin.env
+    code = "import gymnasium; print(type(gymnasium.make('twin.env:ubvms/pool_line-v0').unwrapped).__name__)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0 and out.stdout.strip() == "GymEnv", out.stderr
 
 
 def _episode(env, policy, seed):
