@@ -9,6 +9,7 @@ feedback gains more than 1 per step and blows up within a fraction of a second a
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import math
 import pickle
@@ -63,6 +64,9 @@ def test_mujoco_prints_and_writes_nothing(
 ) -> None:
     """In a fresh working directory: a divergent closed loop, then a force MuJoCo itself finds
     huge (its own warning, and its reset of the data); nothing on stdout, no MUJOCO_LOG.TXT."""
+    # dm_control's import installs its own warning handler; twin.env puts the twin's back.
+    importlib.import_module("twin.env")
+
     assert mujoco.get_mju_user_warning() is twin.sim._keep_warning  # installed at import
     monkeypatch.chdir(tmp_path)
     check_diverged_summary(ClosedLoop(divergent()).run())

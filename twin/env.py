@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,9 +50,13 @@ from dm_env import specs
 from controllers.autopilot import PATH_EXTENSION_M, Autopilot, Command, Estimate, Health, Plan, Planner
 from controllers.guidance import SplinePath
 from twin.faults import SolverFaultInjector
-from twin.loop import ClosedLoop, Tick, autopilot_config
+from twin.loop import ClosedLoop, RunResult, Tick, autopilot_config
 from twin.scenario import SEED_MAX, Scenario, ScenarioError, load_scenario, shown
-from twin.sim import Twin
+from twin.sim import Twin, keep_mujoco_warnings
+
+# dm_control's import routes MuJoCo's warnings to absl's log (stderr); the twin keeps them for
+# its divergence messages and prints nothing (README "CLI"), with or without this module.
+keep_mujoco_warnings()
 
 SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 GYM_NAMESPACE = "ubvms"
@@ -125,10 +129,10 @@ class _Episode:
 
     loop: ClosedLoop
     perception: Autopilot
-    steps: Any  # the loop's generator
+    steps: Generator[Tick, Command | None, RunResult]  # the loop's episode
     tick: Tick | None
     estimate: Estimate | None = None
-    result: Any = None  # twin.loop.RunResult once the run has ended
+    result: RunResult | None = None  # once the run has ended
     over: bool = False  # no more steps: goal, duration, collision (optional) or divergence
     fin_hz: tuple[float, float] = (0.0, 0.0)
     violation: bool = False  # the last step had a safety violation
@@ -317,16 +321,16 @@ class UbvmsTask(control.Task):
             return
         ep.reward = self._reward(ep)
         tick = ep.tick
-        if not ep.over and tick is not None:
-            if tick.at_goal:
-                ep.at_goal = True
-            elif ep.violation and self.terminate_on_collision:
-                pass
-            elif tick.last:
-                ep.truncated = True
-            else:
+        if ep.over or tick is None:
+            return
+        # The first that holds ends the episode: the goal, a violation (if it ends one), the duration.
+        if tick.at_goal:
+            ep.at_goal = True
+        elif not (ep.violation and self.terminate_on_collision):
+            if not tick.last:
                 return
-            self._finish(ep)
+            ep.truncated = True
+        self._finish(ep)
 
     def _reward(self, ep: _Episode) -> float:
         """r = tol(|e|) tol(v_s - u_d) - penalty [violation], + the remaining steps at the goal."""

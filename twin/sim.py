@@ -51,7 +51,13 @@ def _keep_warning(message: str) -> None:
     _MESSAGES.append(str(message))
 
 
-mujoco.set_mju_user_warning(_keep_warning)
+def keep_mujoco_warnings() -> None:
+    """MuJoCo's warnings go to :func:`mujoco_messages`, not to stderr (installed at import; a
+    library that installs its own, as dm_control does at import, is overridden by calling it)."""
+    mujoco.set_mju_user_warning(_keep_warning)
+
+
+keep_mujoco_warnings()
 
 
 def mujoco_messages() -> list[str]:
