@@ -256,3 +256,26 @@ def test_bench_env_cli_prints_each_policy(tmp_path):
         cwd=ROOT,
     )
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "none.toml" in bad.stderr
+
+
+def test_gymnasium_wrappers_for_learning_libraries():
+    """A flat Box observation and a [-1, 1] action, as most learning libraries want them,
+    from Gymnasium's own wrappers; an episode left running is closed at exit (no warning)."""
+    from gymnasium.wrappers import FlattenObservation, RescaleAction
+
+    inner = te.GymEnv(LINE, overrides=SHORT)
+    env = RescaleAction(FlattenObservation(inner), -1.0, 1.0)
+    size = sum(int(np.prod(s.shape)) for s in inner.observation_space.spaces.values())
+    assert env.observation_space.shape == (size,)
+    obs, _ = env.reset(seed=0)
+    obs, *_ = env.step(np.array([1.0, -0.5]))
+    assert obs.shape == (size,) and np.all(np.isfinite(obs))
+    lim = inner.task.fins.max_hz
+    assert inner.task.episode.fin_hz == (lim, -0.5 * lim)
+    code = (
+        "import numpy as np, twin.env as te; "
+        f"e = te.GymEnv({str(LINE)!r}, overrides={{'scenario.duration_s': 2.0}}); "
+        "e.reset(seed=0); e.step(np.zeros(2))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0 and "Exception ignored" not in out.stderr, out.stderr

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from collections.abc import Generator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -241,6 +242,9 @@ class UbvmsTask(control.Task):
         assert isinstance(perception, Autopilot)
         steps = loop.episode()
         ep = _Episode(loop, perception, steps, None)
+        # An episode left running closes its run (the camera's GL contexts) when it is dropped,
+        # or at the interpreter's exit before the modules are torn down.
+        weakref.finalize(ep, steps.close)
         self._episode = ep
         physics.bind(loop.tw, self._advance)
         self._arrive(ep, next(steps))
