@@ -215,6 +215,12 @@ def test_physics_render_is_the_overhead_camera():
     env.reset()
     for _ in range(3):
         env.step(np.array([10.0, 10.0]))
+    # the truth by name, dm_control's way, is the loop's own
+    truth = env.task.episode.tick.truth
+    assert (
+        env.physics.named.data.qpos["ubvms/x"][0] == truth[0]
+        and env.physics.time() == env.task.episode.tick.t
+    )
     img = env.physics.render()
     assert img.shape == (te.RENDER_SIZE[0], te.RENDER_SIZE[1], 3) and img.dtype == np.uint8
     tw = env.task.episode.loop.tw
