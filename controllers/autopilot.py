@@ -251,12 +251,10 @@ class Planner:
                 self._nmpc_limited = Nmpc(replace(cfg.nmpc, max_iter=int(limit)), cfg.model, cfg.fins)
         return self._nmpc
 
-    def reset(self, solve_faults: SolveFaultSource | Callable[[float], SolveFault] | None = None) -> None:
+    def reset(self) -> None:
         """A new run: progress, plans, failure counts and the solver's warm start start over
-        (the solver itself is kept); ``solve_faults`` replaces the fault source when given (its
-        ``max_iter`` must be the same as the first source's)."""
-        if solve_faults is not None:
-            self.solve_faults = solve_faults
+        (the solver itself is kept). A new ``solve_faults`` source may be set before it (its
+        ``max_iter``, a scenario setting, is the one the limited solver was built with)."""
         if self._nmpc is not None:
             self._nmpc.reset()
         self._s_est = 0.0
