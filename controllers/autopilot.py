@@ -208,6 +208,16 @@ def obstacle_horizon(obstacles: np.ndarray, n: int, ts: float, use_prior: bool) 
     return now[:, None, :] + (k * ts)[None, :, None] * vel[:, None, :]
 
 
+def carry_pose(pose: np.ndarray, velocity: np.ndarray, dt: float) -> np.ndarray:
+    """A measured pose [x m, y m, psi rad] carried dt (s) ahead with the body-frame velocity
+    [u m/s, v m/s, r rad/s]; the pose itself when dt is not positive."""
+    if dt <= 0.0:
+        return pose
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    u, v, r = velocity[0], velocity[1], velocity[2]
+    return pose + dt * np.array([c * u - s * v, s * u + c * v, r])
+
+
 class Planner:
     """The deciding half of the paper's autopilot: guidance along the path, the NMPC with its
     faults, the fallback to the previous plan and the safe stops, and the fin allocation. It
@@ -454,12 +464,8 @@ class Autopilot:
         the ESO's velocity estimate, and that velocity [u, v, r]; None before the first pose."""
         if not self.initialised:
             return None
-        pose, vel = self.last_pose, self.eso.velocity
-        dt = t - self.t_measured
-        if dt > 0.0:
-            c, s = math.cos(pose[2]), math.sin(pose[2])
-            pose = pose + dt * np.array([c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2]])
-        return pose, vel
+        vel = self.eso.velocity
+        return carry_pose(self.last_pose, vel, t - self.t_measured), vel
 
     # ------------------------------------------------------------------------------- sonar
     def on_scan(self, t: float, detections: Sequence[tuple[float, float, float]]) -> list[int]:

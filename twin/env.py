@@ -48,10 +48,9 @@ from dm_control.rl import control
 from dm_control.utils import rewards
 from dm_env import specs
 
-from controllers.autopilot import PATH_EXTENSION_M, Autopilot, Command, Estimate, Health, Plan, Planner
-from controllers.guidance import SplinePath
+from controllers.autopilot import Autopilot, Command, Estimate, Health, Plan, Planner, carry_pose
 from twin.faults import SolverFaultInjector
-from twin.loop import ClosedLoop, RunResult, Tick, autopilot_config
+from twin.loop import ClosedLoop, RunResult, Tick, autopilot_config, control_steps
 from twin.scenario import SEED_MAX, Scenario, ScenarioError, load_scenario, shown
 from twin.sim import Twin, keep_mujoco_warnings
 
@@ -187,10 +186,8 @@ class UbvmsTask(control.Task):
         self.ts_s = self.config.nmpc.ts_s
         self.slots = self.config.obstacle_slots
         self.n_obstacles = len(sc.obstacles)
-        dt = sc.physics.timestep_s
-        self.n_ctrl = max(1, round(sc.controller.ts_s / dt))
-        self.n_steps = round(sc.scenario.duration_s / dt) // self.n_ctrl  # control cycles in a run
-        self.path = SplinePath(sc.path.waypoints, extension_m=PATH_EXTENSION_M)
+        self.n_ctrl = control_steps(sc)
+        self.n_steps = round(sc.scenario.duration_s / sc.physics.timestep_s) // self.n_ctrl  # cycles in a run
 
     # ------------------------------------------------------------------ specs
     def action_spec(self, physics: TwinPhysics) -> specs.BoundedArray:
@@ -413,9 +410,10 @@ class UbvmsTask(control.Task):
                 obs["obstacles_body"][:m, 0:2] = rel @ rot.T
                 # relative velocity: the obstacle's minus the vehicle's, both in the body frame
                 obs["obstacles_body"][:m, 2:4] = est.obstacles[:, 2:4] @ rot.T - est.velocity[:2]
-            ep.path_s, _ = self.path.closest(float(xy[0]), float(xy[1]), s_hint=ep.path_s)
-            s0 = ep.path_s
-            ahead = np.array([self.path.point(s0 + (i + 1) * PATH_SPACING_M)[:2] for i in range(PATH_POINTS)])
+            path = ep.perception.path  # the vehicle's own (the planner's) path
+            ep.path_s, _ = path.closest(float(xy[0]), float(xy[1]), s_hint=ep.path_s)
+            ahead_s = ep.path_s + PATH_SPACING_M * np.arange(1, PATH_POINTS + 1)
+            ahead = np.array([path.point(float(q))[:2] for q in ahead_s])
             obs["path_ahead"] = (ahead - xy) @ rot.T
         if self.privileged:
             tw = ep.loop.tw
@@ -450,9 +448,8 @@ def load(
     sc = _scenario(scenario, overrides)
     task = UbvmsTask(sc, random, privileged, terminate_on_collision, reward)
     physics = TwinPhysics(wrapper.MjData(task._probe.data))
-    n_ctrl = task.n_ctrl
     # The duration is the task's (its last cycle is the run's), not a step count of dm_control's.
-    return control.Environment(physics, task, n_sub_steps=n_ctrl, legacy_step=False)
+    return control.Environment(physics, task, n_sub_steps=task.n_ctrl, legacy_step=False)
 
 
 def _task_of(env: Any) -> UbvmsTask:
@@ -476,10 +473,7 @@ def estimate_from_observation(obs: dict[str, np.ndarray], use_eso: bool = True) 
     pose = np.array(obs["pose"], dtype=float)
     age = float(obs["pose_age"][0])
     vel = np.array(obs["velocity"], dtype=float)
-    believed = pose
-    if use_eso and age > 0.0:
-        c, s = math.cos(pose[2]), math.sin(pose[2])
-        believed = pose + age * np.array([c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2]])
+    believed = carry_pose(pose, vel, age) if use_eso else pose
     return Estimate(
         pose_measured=pose,
         pose_age_s=age,

@@ -166,6 +166,11 @@ def autopilot_config(sc: Scenario, plant_fins: FinParams) -> AutopilotConfig:
     )
 
 
+def control_steps(sc: Scenario) -> int:
+    """Physics steps in one control period Ts (at least one)."""
+    return max(1, round(sc.controller.ts_s / sc.physics.timestep_s))
+
+
 def pool_walls(sc: Scenario) -> tuple[float, float, float, float]:
     """The pool's inner faces [x_min, x_max, y_min, y_max] (m, world): known to the vehicle, as
     the scanning sonar's wall mask knows them."""
@@ -295,7 +300,7 @@ class ClosedLoop:
     ) -> Generator[Tick, Command | None, RunResult]:
         sc, tw, ctl = self.sc, self.tw, self.controller
         dt = sc.physics.timestep_s
-        n_ctrl = max(1, round(sc.controller.ts_s / dt))
+        n_ctrl = control_steps(sc)
         n_cam = max(1, round(1.0 / (sc.sensors.camera.frame_rate_hz * dt)))
         n_metric = max(1, round(METRICS_PERIOD_S / dt))
         n_scan = self.obstacles.scan_steps  # the ideal sonar's scans; 0 for the scanning sonar
