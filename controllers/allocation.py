@@ -1,4 +1,4 @@
-"""Allocation: tau = [f_u, 0, f_r] <-> left/right ribbon-fin frequencies (PAPER.md section 6).
+"""Allocation: tau = [f_u, 0, f_r] <-> left/right ribbon-fin frequencies (docs/method.md §9).
 
 The paper maps the computed forces to the fin frequencies "by scale factors":
 thrust per fin is k f, the two fins push along body x at lateral offsets +-a:

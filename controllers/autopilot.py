@@ -14,14 +14,15 @@ It imports NumPy, SciPy, CasADi and filterpy only (through the other controllers
 nothing of the twin, the sensors, MuJoCo, OpenCV or Rerun (tests/test_boundaries.py).
 
 Any object with ``on_pose``, ``believed_pose``, ``on_scan`` and ``control`` can stand in for
-it in the twin's loop (``twin.loop.ClosedLoop(scenario, controller=...)``).
+it in the twin's loop (``twin.run.loop.ClosedLoop(scenario, controller=...)``).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -33,7 +34,7 @@ from controllers.nmpc import Nmpc, NmpcConfig, NmpcResult
 from controllers.tracking import ObstacleTracker, TrackingConfig
 
 # The reference runs this far past the path's end, so the vehicle is not pulled to a stop on
-# the goal (PAPER.md section 7).
+# the goal (docs/method.md §12.19).
 PATH_EXTENSION_M = 5.0
 
 
@@ -69,29 +70,32 @@ class AutopilotConfig:
     enforce_wall_deadline: bool = False
 
 
-@dataclass(frozen=True)
-class SolveFault:
-    """A fault of one NMPC solve on the vehicle's computer (injected by the twin, twin/faults.py):
-    ``limited``: the solve is cut at the injected iteration limit; ``nan``: a NaN reaches the
-    solve's parameters (the state estimate); ``solve_s``: the solve takes this long (s), past
-    the deadline Ts; None: as long as it takes."""
+class NmpcSolver(Protocol):
+    """What the planner needs of its NMPC: :class:`controllers.nmpc.Nmpc` is one; the twin wraps
+    one with its injected solver faults (twin.run.faults.FaultyNmpc), and any model predictive
+    controller with the same two methods can stand in."""
 
-    limited: bool = False
-    nan: bool = False
-    solve_s: float | None = None
+    def reset(self) -> None: ...
+
+    def solve(
+        self,
+        x0: np.ndarray,
+        d_hat: np.ndarray,
+        u_prev: np.ndarray,
+        xref: np.ndarray,
+        obstacles_now: np.ndarray,
+        obstacles_pred: np.ndarray,
+        r_th: np.ndarray,
+        use_prior: bool,
+    ) -> NmpcResult: ...
 
 
-NO_FAULT = SolveFault()
+NmpcFactory = Callable[[AutopilotConfig], NmpcSolver]
 
 
-class SolveFaultSource:
-    """What the autopilot asks before each solve (twin/faults.py SolverFaultInjector is one):
-    ``max_iter`` is the iteration limit a limited solve uses (None: none is ever limited)."""
-
-    max_iter: int | None = None
-
-    def __call__(self, t: float) -> SolveFault:
-        return NO_FAULT
+def default_nmpc(config: AutopilotConfig) -> Nmpc:
+    """The paper's NMPC for a configuration (the planner's default)."""
+    return Nmpc(config.nmpc, config.model, config.fins)
 
 
 @dataclass
@@ -219,13 +223,13 @@ def carry_pose(pose: np.ndarray, velocity: np.ndarray, dt: float) -> np.ndarray:
 
 
 class Planner:
-    """The deciding half of the paper's autopilot: guidance along the path, the NMPC with its
-    faults, the fallback to the previous plan and the safe stops, and the fin allocation. It
-    works from an :class:`Estimate` only, so it can run on an environment's observation as well
+    """The deciding half of the paper's autopilot: guidance along the path, the NMPC, the
+    fallback to the previous plan and the safe stops, and the fin allocation. It works from an
+    :class:`Estimate` only, so it can run on an environment's observation as well
     (twin.env.AutopilotPolicy); :class:`Autopilot` pairs it with the estimators.
 
     Args:
-        config, waypoints, desired_speed_mps, solve_faults: as :class:`Autopilot`'s.
+        config, waypoints, desired_speed_mps, make_nmpc: as :class:`Autopilot`'s.
         health: where the fault counts go (default a new one).
     """
 
@@ -234,37 +238,30 @@ class Planner:
         config: AutopilotConfig,
         waypoints: Sequence[Sequence[float]],
         desired_speed_mps: float,
-        solve_faults: SolveFaultSource | Callable[[float], SolveFault] | None = None,
         health: Health | None = None,
+        make_nmpc: NmpcFactory | None = None,
     ) -> None:
         self.config = config
         self.path = SplinePath(waypoints, extension_m=PATH_EXTENSION_M)
         self.desired_speed_mps = float(desired_speed_mps)
         self.ts_s = config.nmpc.ts_s
-        self.solve_faults = solve_faults
         self.health = health if health is not None else Health()
-        self._nmpc: Nmpc | None = None
-        self._nmpc_limited: Nmpc | None = None
+        self._make_nmpc = make_nmpc or default_nmpc
+        self._nmpc: NmpcSolver | None = None
         self.reset()
 
     @property
-    def nmpc(self) -> Nmpc:
+    def nmpc(self) -> NmpcSolver:
         """The NMPC, built on first use (a solver build takes about 0.6 s: an environment whose
         policy is not the NMPC never builds one)."""
         if self._nmpc is None:
-            cfg = self.config
-            self._nmpc = Nmpc(cfg.nmpc, cfg.model, cfg.fins)
+            self._nmpc = self._make_nmpc(self.config)
             self._nmpc.reset()
-            limit = getattr(self.solve_faults, "max_iter", None)
-            # The solver a limited solve uses: the same problem, cut at the injected iteration limit.
-            if limit:
-                self._nmpc_limited = Nmpc(replace(cfg.nmpc, max_iter=int(limit)), cfg.model, cfg.fins)
         return self._nmpc
 
     def reset(self) -> None:
         """A new run: progress, plans, failure counts and the solver's warm start start over
-        (the solver itself is kept). A new ``solve_faults`` source may be set before it (its
-        ``max_iter``, a scenario setting, is the one the limited solver was built with)."""
+        (the solver itself is kept)."""
         if self._nmpc is not None:
             self._nmpc.reset()
         self._s_est = 0.0
@@ -276,7 +273,6 @@ class Planner:
 
     def _solve(
         self,
-        fault: SolveFault,
         x0: np.ndarray,
         d_hat: np.ndarray,
         tau: np.ndarray,
@@ -285,24 +281,18 @@ class Planner:
         pred: np.ndarray,
         r_th: np.ndarray,
     ) -> tuple[NmpcResult, float, bool]:
-        """One solve with its fault: the result, its duration (s) and whether it came after Ts."""
+        """One solve: the result, its duration on the vehicle's computer (s) and whether it came
+        after Ts. Every solve is timed: a measured time past Ts is an overrun (counted; late
+        only with ``enforce_wall_deadline``); a computer time the solver reports itself
+        (``NmpcResult.computer_time_s``, an injected slow solve's) past Ts is late."""
         cfg = self.config
-        nmpc = self.nmpc
-        if fault.limited and self._nmpc_limited is not None:
-            nmpc = self._nmpc_limited
-            nmpc.warm_start = self.nmpc.warm_start  # the same warm start, cut at the limit
-        if fault.nan:
-            x0 = x0.copy()
-            x0[0] = math.nan
-        res = nmpc.solve(x0, d_hat, tau, xref, now, pred, r_th, cfg.use_prior)
-        if nmpc is not self.nmpc:
-            self.nmpc.warm_start = nmpc.warm_start
+        res = self.nmpc.solve(x0, d_hat, tau, xref, now, pred, r_th, cfg.use_prior)
         h = self.health
         overrun = res.solve_time_s > self.ts_s
         h.wall_overruns += overrun
-        late = fault.solve_s is not None or (cfg.enforce_wall_deadline and overrun)
-        solve_s = fault.solve_s if fault.solve_s is not None else res.solve_time_s
-        return res, solve_s, late
+        reported = res.computer_time_s
+        late = (reported is not None and reported > self.ts_s) or (cfg.enforce_wall_deadline and overrun)
+        return res, reported if reported is not None else res.solve_time_s, late
 
     def _decide(self, pose_age_s: float, res: NmpcResult, late: bool) -> tuple[np.ndarray, bool, str]:
         """The input to apply [f_u N, f_r N m], whether it is the previous plan's (a fallback),
@@ -359,8 +349,7 @@ class Planner:
         obs = est.obstacles
         pred = obstacle_horizon(obs, n, ts, cfg.use_prior)
         now, r_th = obs[:, 0:2], obs[:, 4]
-        fault = self.solve_faults(t) if self.solve_faults is not None else NO_FAULT
-        res, solve_s, late = self._solve(fault, x0, d_hat, tau, xref, now, pred, r_th)
+        res, solve_s, late = self._solve(x0, d_hat, tau, xref, now, pred, r_th)
         u, fallback, stop = self._decide(est.pose_age_s, res, late)
         freqs = (0.0, 0.0) if stop else cfg.fins.to_frequencies(*u)
         plan = Plan(res.x_pred, pred, now, r_th, bool(res.success), res.status, solve_s, late, fallback, stop)
@@ -379,7 +368,8 @@ class Autopilot:
         config: the resolved ``[controller]`` settings.
         waypoints: the planner's [x, y] points (m, world frame).
         desired_speed_mps: the surge speed along the path (m/s).
-        solve_faults: what the solver's faults are at each solve (twin/faults.py), default none.
+        make_nmpc: builds the NMPC from the configuration, on first use (default
+            :func:`default_nmpc`; the twin passes one that injects its solver faults).
     """
 
     def __init__(
@@ -387,11 +377,11 @@ class Autopilot:
         config: AutopilotConfig,
         waypoints: Sequence[Sequence[float]],
         desired_speed_mps: float,
-        solve_faults: SolveFaultSource | Callable[[float], SolveFault] | None = None,
+        make_nmpc: NmpcFactory | None = None,
     ) -> None:
         self.config = config
         self.health = Health()
-        self.planner = Planner(config, waypoints, desired_speed_mps, solve_faults, self.health)
+        self.planner = Planner(config, waypoints, desired_speed_mps, self.health, make_nmpc)
         self.path = self.planner.path
         self.desired_speed_mps = self.planner.desired_speed_mps
         self.eso = ExtendedStateObserver(config.model, config.eso_gains)
@@ -410,7 +400,7 @@ class Autopilot:
         self._pose_seen = -math.inf  # the capture time of the newest pose the last cycle had
 
     @property
-    def nmpc(self) -> Nmpc:
+    def nmpc(self) -> NmpcSolver:
         """The planner's NMPC."""
         return self.planner.nmpc
 

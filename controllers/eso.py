@@ -1,4 +1,4 @@
-"""The paper's three extended state observers (PAPER.md section 4, paper eq. 10-13).
+"""The paper's three extended state observers (docs/method.md §4, the paper's eq. 10-13).
 
 Each channel is a third-order observer with a bounded tanh correction (the paper's
 replacement for ADRC's fal()). With e the estimation error of the measured quantity:

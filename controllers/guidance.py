@@ -1,4 +1,4 @@
-"""Path guidance: the reference the NMPC tracks (PAPER.md section 3, "Reference").
+"""Path guidance: the reference the NMPC tracks (docs/method.md §7).
 
 The planner's waypoints are joined by a natural cubic spline in x and y over the chord-length
 parameter, then resampled into equal-arc-length segments. The vehicle takes the closest path point
@@ -6,7 +6,7 @@ as its target and the reference advances along the path from there over the hori
 reference is the tangent angle.
 
 Beyond the last waypoint the path continues as a straight extension along the end tangent
-(PAPER.md section 7): a horizon that ends at the goal makes the NMPC slow down and hover there, so
+(docs/method.md §12.19): a horizon that ends at the goal makes the NMPC slow down and hover there, so
 the reference must run past the end, and the goal test accepts having passed it.
 
 Units: metres for positions and arc lengths, radians for angles.
@@ -266,7 +266,7 @@ def progress_target(s_closest: float, s_target: float, step_m: float, lead_m: fl
     target advances by step_m (desired speed x Ts) each cycle but never more than
     lead_m ahead of the closest point, nor behind it: a vehicle that stops in front
     of an obstacle sees its reference move on, so waiting stops being cheaper than
-    a detour (PAPER.md section 7: closest-point guidance never passes a static
+    a detour (docs/method.md §7.2: closest-point guidance never passes a static
     obstacle on the path).
     """
     if lead_m <= 0.0:

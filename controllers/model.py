@@ -1,4 +1,4 @@
-"""The paper's 3-DOF model (PAPER.md section 2), written once for NumPy and CasADi.
+"""The paper's 3-DOF model (docs/method.md §2), written once for NumPy and CasADi.
 
     eta_dot = J(psi) nu
     M nu_dot + C(nu) nu + D nu = tau + tau_d
@@ -15,13 +15,17 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import casadi as ca
 import numpy as np
 
 
 @dataclass(frozen=True)
 class ModelParams:
-    """Inertias incl. added mass and linear damping (SI), the paper's eq. 2 by default."""
+    """Inertias incl. added mass and linear damping (SI), the paper's eq. 2 by default.
+
+    These defaults are the one source of the vehicle's planar parameters: the scenario's
+    ``[vehicle]`` defaults are taken from them, and a test checks the MJCF's fluid-plugin
+    configuration (models/ubvms/scene.xml) against them.
+    """
 
     m11: float = 57.5  # kg, 55 vehicle + 2.5 manipulator
     m22: float = 61.3  # kg
@@ -55,6 +59,8 @@ def state_derivative(
 
 def state_derivative_casadi(s: Any, tau: Any, d: Any, p: ModelParams) -> Any:
     """d/dt [x, y, psi, u, v, r] as a CasADi expression (SX or MX)."""
+    import casadi as ca  # here, not at import: the parameters above need no CasADi (twin.scenario)
+
     return ca.vertcat(*_rhs(s, tau, d, p, ca.cos, ca.sin))
 
 

@@ -3,7 +3,7 @@
 What is compiled (one shared library per problem structure): a CasADi Function of one flat
 input vector
 
-    [p (the NMPC's parameters, controllers.nmpc.ParamLayout) | w0 | lam_x0 | lam_g0]
+    [p (the NMPC's parameters, controllers.nmpc_problem.ParamLayout) | w0 | lam_x0 | lam_g0]
 
 to one flat output vector [w | lam_x | lam_g | f | x_pred (Np + 1 rows of 6)]: the whole
 sqpmethod + qrqp solve of ``build_sqp_problem`` (the options of ``"sqp"``) and the
@@ -21,7 +21,7 @@ jobs; -O1 builds in 4 s and runs 5 % slower); Nc = 5 45 s; Nc = 25 about 4 min (
 derivatives over the MX chain, a dense Hessian of 50).
 
 Cache key: a hash of the problem's structure only, since every number that is not a size is
-a parameter (weights, fin lever arm and limits, Ts, the model): controllers.nmpc's
+a parameter (weights, fin lever arm and limits, Ts, the model): controllers.nmpc_problem's
 PROBLEM_VERSION and a hash of its builders' source (problem_source_hash), Np, Nc, the
 obstacle slots, the solver and its options (max_iter, tolerances, line search ...), the
 CasADi version, this module's CODEGEN_VERSION and the platform, then the compiler (its
@@ -71,8 +71,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from controllers import nmpc
-from controllers.nmpc import SMALL_STEP_KKT, kkt_multipliers
+from controllers import nmpc_problem as nmpc
+from controllers.nmpc_problem import SMALL_STEP_KKT, kkt_multipliers
 
 try:
     import fcntl

@@ -1,4 +1,5 @@
-"""Obstacle tracking: one constant-velocity Kalman filter per obstacle (PAPER.md section 5, eq. 12-17).
+"""Obstacle tracking: one constant-velocity Kalman filter per obstacle (docs/method.md §5-§6, the
+paper's eq. 14-17).
 
 Each filter is *predicted* every control cycle and *updated* only when a sonar scan completes, so
 between scans its position covariance grows and with it the robust safety radius
@@ -9,7 +10,7 @@ between scans its position covariance grows and with it the robust safety radius
 with the filter's velocity, p + k Ts v (eq. 17), or, "without priori", held at its current position.
 
 Units: positions m, velocities m/s, times s. State [x, y, vx, vy] in the world frame.
-Per PAPER.md section 7 a track starts from two scans: its velocity is the finite difference of the
+As docs/method.md §12.15 says, a track starts from two scans: its velocity is the finite difference of the
 first two measured positions rather than an arbitrary zero that would be extrapolated with confidence.
 """
 
