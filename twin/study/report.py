@@ -1,23 +1,23 @@
-"""A study's report: per cell (case and grid values) statistics with 95 % Wilson intervals, a comparison with
-published figures, and matplotlib figures (``DIR/report.md``, ``DIR/cells.csv``,
-``DIR/figures/*.png``). Everything here is computed from the rows of ``results.csv``."""
+"""A study's results and report: ``DIR/results.csv`` (one row per run, collected from the run
+directories), and from its rows per cell (case and grid values) statistics with 95 % Wilson
+intervals, a comparison with published figures and matplotlib figures (``DIR/report.md``,
+``DIR/cells.csv``, ``DIR/figures/*.png``)."""
 
 from __future__ import annotations
 
 import csv
 import hashlib
 import io
+import json
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from twin.outputs import write_atomic
-from twin.study import cell_text
-
-if TYPE_CHECKING:
-    from twin.study import Study
+from twin.io.outputs import read_timeseries, write_atomic
+from twin.scenario import ScenarioError
+from twin.study.spec import Study, cell_text, flatten
 
 Z95 = 1.959963984540054  # the two-sided 95 % normal quantile
 
@@ -248,22 +248,19 @@ def run_tracking(run_dir: Path) -> list[dict[str, float]]:
     path = run_dir / "timeseries.csv"
     if not path.is_file():
         return []
-    with open(path, newline="", encoding="utf-8") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        rows = np.array([[float(v) for v in r] for r in reader], dtype=float)
-    if header is None or rows.size == 0:
+    try:
+        cols = read_timeseries(path)
+    except ScenarioError:  # header only (a run that ended at once) or unreadable: no tracking
         return []
-    col = {c: i for i, c in enumerate(header)}
-    t, x, y = rows[:, col["t"]], rows[:, col["x"]], rows[:, col["y"]]
+    t, x, y = cols["t"], cols["x"], cols["y"]
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
     out = []
     i = 0
-    while f"obs{i}_x" in col:
-        ox, oy = rows[:, col[f"obs{i}_x"]], rows[:, col[f"obs{i}_y"]]
-        speed = np.hypot(rows[:, col[f"obs{i}_vx"]], rows[:, col[f"obs{i}_vy"]])
-        tracked = np.isfinite(rows[:, col[f"obs{i}_x_est"]])
-        r_th = rows[:, col[f"obs{i}_r_th"]]
+    while f"obs{i}_x" in cols:
+        ox, oy = cols[f"obs{i}_x"], cols[f"obs{i}_y"]
+        speed = np.hypot(cols[f"obs{i}_vx"], cols[f"obs{i}_vy"])
+        tracked = np.isfinite(cols[f"obs{i}_x_est"])
+        r_th = cols[f"obs{i}_r_th"]
         dist = np.hypot(x - ox, y - oy)
         closest = int(np.argmin(dist))
         seen = int(np.argmax(tracked)) if tracked.any() else None
@@ -433,3 +430,62 @@ def _save(fig: Any, path: Path) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     write_atomic(path, buf.getvalue())
+
+
+# ------------------------------------------------------------------------------------ results
+def collect_rows(study: Study, out: Path) -> list[dict[str, Any]]:
+    """One row per finished job of the study (in the study's order), flattened summaries."""
+    rows = []
+    for run_id, name, cell, seed in study.runs():
+        d = out / "runs" / run_id
+        row: dict[str, Any] = {"run_id": run_id, "scenario": name, "seed": seed}
+        row.update(dict(cell))  # the case's label (with cases), then the grid's values
+        if (d / "summary.json").is_file():
+            summary = json.loads((d / "summary.json").read_text(encoding="utf-8"))
+            # A run whose physics diverged is a finished run (never a success), marked as such.
+            row["status"] = "diverged" if summary.get("status") == "diverged" else "ok"
+            row["error"] = None
+            for k, v in flatten(summary).items():
+                if k in ("scenario", "seed", "status"):
+                    continue
+                # A summary field named like a grid key (sensors.sonar.scan_period_s: the period the
+                # sonar really has, the step being whole) keeps the grid's column; it gets its own.
+                row[f"summary.{k}" if k in row else k] = v
+        elif (d / "error.json").is_file():
+            err = json.loads((d / "error.json").read_text(encoding="utf-8"))
+            row["status"], row["error"] = "failed", err.get("error", "")
+        else:
+            continue
+        rows.append(row)
+    return rows
+
+
+def results_columns(study: Study, rows: list[dict[str, Any]]) -> list[str]:
+    cols = ["run_id", "scenario", "seed", *study.cell_keys, "status", "error"]
+    seen = set(cols)
+    for r in rows:
+        for k in r:
+            if k not in seen:
+                seen.add(k)
+                cols.append(k)
+    return cols
+
+
+def write_results(study: Study, out: Path) -> list[dict[str, Any]]:
+    """Rebuild ``results.csv`` and ``report.md`` (+ figures) from the run directories."""
+    rows = collect_rows(study, out)
+    cols = results_columns(study, rows)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(cols)
+    for r in rows:
+        w.writerow([cell_text(r.get(c)) for c in cols])
+    write_atomic(out / "results.csv", buf.getvalue())
+    write_report(study, out, rows)
+    return rows
+
+
+def read_results(path: str | Path) -> list[dict[str, str]]:
+    """``results.csv`` as dicts of strings."""
+    with open(path, newline="", encoding="utf-8") as f:
+        return list(csv.DictReader(f))
