@@ -1,11 +1,12 @@
 """Writing a run's outputs: strict JSON, the time series as CSV, atomic files.
 
-Shared by ``twin run`` (twin/cli.py) and the studies (twin/study.py), so a study's run
+Shared by ``twin run`` (twin/cli.py) and the studies (twin/study/), so a study's run
 directory holds exactly what ``twin run`` writes.
 """
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -198,3 +199,42 @@ class OutputDir:
             except OSError:
                 break  # something else wrote there meanwhile: keep it
         self._created = []
+
+
+def read_timeseries(path: Path) -> dict[str, np.ndarray]:
+    """A ``timeseries.csv`` as columns of floats by name (``nan`` and empty fields are NaN): the
+    one reader of the time series, for ``twin plot`` and a study's report.
+
+    Raises:
+        ScenarioError: the file is unreadable, empty, header only, or a row or value is malformed.
+    """
+    from twin.scenario import ScenarioError
+
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc}") from None
+    rows = [row for row in rows if row]  # blank lines, e.g. a trailing one
+    if not rows:
+        raise ScenarioError(f"{path}: empty file (run `twin run` again)")
+    header = [name.strip() for name in rows[0]]
+    dup = sorted({name for name in header if header.count(name) > 1})
+    if dup:
+        raise ScenarioError(f"{path}: duplicate column {dup[0]!r}")
+    if len(rows) < 2:
+        raise ScenarioError(f"{path}: header only, no data rows")
+    values = np.empty((len(rows) - 1, len(header)))
+    for n, row in enumerate(rows[1:]):
+        line = n + 2
+        if len(row) != len(header):
+            raise ScenarioError(f"{path} line {line}: {len(row)} fields, the header has {len(header)}")
+        for j, field in enumerate(row):
+            field = field.strip()
+            try:
+                values[n, j] = float(field) if field else math.nan
+            except ValueError:
+                raise ScenarioError(
+                    f"{path} line {line}, column {header[j]!r}: not a number: {field!r}"
+                ) from None
+    return {name: values[:, j] for j, name in enumerate(header)}

@@ -10,10 +10,10 @@ file                       paper          what
 =========================  =============  ==========================================================
 ``path.png``               Figs. 4 / 9    path, truth and measured track, obstacles' true and
                                           estimated tracks, the closest approach to each obstacle
-``velocity.png``           Fig. 6         u, v, r: truth against the ESO estimate
-``disturbance.png``        Fig. 7         tau_du, tau_dv, tau_dr: truth against the ESO estimate
-``input.png``              Fig. 8         commanded f_u, f_r and the fin frequencies
-``obstacle_velocity.png``  Fig. 10b       each obstacle's vx, vy: truth against the Kalman estimate
+``velocity.png``           Fig. 6a-c      u, v, r: truth against the ESO estimate
+``disturbance.png``        Fig. 6d-f      tau_du, tau_dv, tau_dr: truth against the ESO estimate
+``input.png``              Figs. 7, 10b   commanded f_u, f_r (Fig. 7) and the fin frequencies (10b)
+``obstacle_velocity.png``  Fig. 8         each obstacle's vx, vy: truth against the Kalman estimate
 ``clearance.png``                         clearance to each obstacle and its robust radius r_th
 ``cross_track.png``                       signed cross-track error
 =========================  =============  ==========================================================
@@ -26,7 +26,6 @@ rendered by Agg.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import os
@@ -39,7 +38,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
-from twin.outputs import check_output_path
+from twin.io.outputs import check_output_path, read_timeseries
 from twin.scenario import ScenarioError
 
 DPI = 120
@@ -97,38 +96,6 @@ class RunData:
     def title(self) -> str:
         """``<scenario>, seed <n>``: the first line of every figure's title."""
         return f"{self.scenario}, seed {self.seed}"
-
-
-def _read_csv(path: Path) -> dict[str, np.ndarray]:
-    """The CSV as columns of floats; ``nan`` and empty fields are NaN. Raises ScenarioError."""
-    try:
-        with path.open(newline="", encoding="utf-8") as f:
-            rows = list(csv.reader(f))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"{path}: cannot read: {exc}") from None
-    rows = [row for row in rows if row]  # blank lines, e.g. a trailing one
-    if not rows:
-        raise ScenarioError(f"{path}: empty file (run `twin run` again)")
-    header = [name.strip() for name in rows[0]]
-    dup = sorted({name for name in header if header.count(name) > 1})
-    if dup:
-        raise ScenarioError(f"{path}: duplicate column {dup[0]!r}")
-    if len(rows) < 2:
-        raise ScenarioError(f"{path}: header only, no data rows")
-    values = np.empty((len(rows) - 1, len(header)))
-    for n, row in enumerate(rows[1:]):
-        line = n + 2
-        if len(row) != len(header):
-            raise ScenarioError(f"{path} line {line}: {len(row)} fields, the header has {len(header)}")
-        for j, field in enumerate(row):
-            field = field.strip()
-            try:
-                values[n, j] = float(field) if field else math.nan
-            except ValueError:
-                raise ScenarioError(
-                    f"{path} line {line}, column {header[j]!r}: not a number: {field!r}"
-                ) from None
-    return {name: values[:, j] for j, name in enumerate(header)}
 
 
 def _read_summary(path: Path) -> dict:
@@ -201,7 +168,7 @@ def load_run(run_dir: str | Path) -> RunData:
     csv_path = run_dir / "timeseries.csv"
     if not csv_path.is_file():
         raise ScenarioError(f"{run_dir}: no timeseries.csv (run `twin run` first)")
-    cols = _read_csv(csv_path)
+    cols = read_timeseries(csv_path)
     missing = [name for name in BASE_COLUMNS if name not in cols]
     obstacles = tuple(sorted(int(m.group(1)) for name in cols if (m := _OBS_X.fullmatch(name))))
     missing += [f"obs{i}_{k}" for i in obstacles for k in OBSTACLE_KEYS if f"obs{i}_{k}" not in cols]

@@ -20,6 +20,8 @@ Entities:
   the horizon and the obstacles' predicted positions;
 - ``world/sonar/beam|returns``: the last ping's beam and the echoes of the last cycle's pings;
 - ``world/measured_pose``: the camera's pose measurement (an arrow along the measured heading);
+- ``world/track``: the vehicle's true track so far (a line strip, logged every TRACK_PERIOD_S and
+  at the end), so the avoidance is visible at any time cursor, the end's included;
 - ``camera/image``: overhead frames as JPEG at ``[recording] camera_rate_hz``;
 - ``plots/<group>/<channel>``: one entity per channel (its truth, then its estimate or target,
   see PLOTS); one time-series view per quantity in one unit;
@@ -53,20 +55,25 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from sensors.camera import current_kinematics, overhead_scene
+from twin.physics.world import ARM_ACTUATORS, ARM_JOINTS, VEHICLE_PREFIX, WALL_NAMES
 from twin.scenario import Scenario
-from twin.world import ARM_ACTUATORS, ARM_JOINTS, VEHICLE_PREFIX, WALL_NAMES
 
 APPLICATION_ID = "ubvms_twin"
-DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"  # where a plain `rerun` listens
+DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/relay"  # what a plain `rerun` (0.47) prints
 FLUSH_TIMEOUT_S = 30.0
 VIEWER_CHECK_TIMEOUT_S = 3.0  # check_viewer: how long a viewer has to answer before a run starts
 VIEWER_SCHEMES = {"rerun+http": False, "rerun+https": True, "rerun": True}  # scheme -> TLS
-# The gRPC method rr.GrpcSink streams a recording with (Rerun's message proxy).
+# The gRPC method rr.GrpcSink streams a recording with (rerun-sdk 0.47, for a /relay or /proxy URL
+# alike). A 0.47 viewer serves it under this, its old name, and as MessageRelayService/WriteMessages.
 WRITE_MESSAGES = "/rerun.sdk_comms.v1alpha1.MessageProxyService/WriteMessages"
 TIMELINE = "sim_time"
 ARM_BODIES = ("arm_base", "upper_arm", "forearm", "wrist", "finger_left", "finger_right")
 VISUAL_GROUP = 2  # the vehicle's visual geoms (group 3 holds the collision shapes)
 CIRCLE_SEGMENTS = 48
+# The travelled track: a point each time the vehicle has moved this far (m), the strip so far
+# logged this often (s of simulated time) and at the end: a 130 s run's track costs tens of kB.
+TRACK_STEP_M = 0.02
+TRACK_PERIOD_S = 1.0
 # Batching: a file-only recording holds each entity's rows until the run ends (one chunk per
 # entity; the bound keeps memory in check on long runs); a live viewer gets a flush a second.
 FILE_BATCHING = rr.ChunkBatcherConfig(
@@ -480,6 +487,9 @@ class Recorder:
         # Per plot name: the running [min, max] of what it shows (the final y ranges).
         self._extent = {p.name: [math.inf, -math.inf] for p in self._plots}
         self._t_last = 0.0
+        self._track: list[tuple[float, float]] = []  # the true track's points (m, world)
+        self._track_tip = (0.0, 0.0)  # where the vehicle was at the last cycle (m, world)
+        self._next_track_t = 0.0
         self._eye: tuple | None = None
         self._closed = False
         self.frames = 0
@@ -593,6 +603,7 @@ class Recorder:
             rec.log(
                 f"world/arm/{name}", rr.Transform3D(translation=now.xpos[b], quaternion=_xyzw(now.xquat[b]))
             )
+        self._track_point(float(now.xpos[self._hull_id][0]), float(now.xpos[self._hull_id][1]), t)
         if math.isfinite(row["x_meas"]):
             rec.log(
                 "world/measured_pose",
@@ -660,6 +671,24 @@ class Recorder:
                     ext[0], ext[1] = min(ext[0], *fin), max(ext[1], *fin)
         self.rows += 1
 
+    def _track_point(self, x: float, y: float, t: float) -> None:
+        """The vehicle at (x, y) (m) at t (s): a new point of the track once it has moved
+        TRACK_STEP_M, and the track so far logged every TRACK_PERIOD_S."""
+        last = self._track[-1] if self._track else None
+        if last is None or math.hypot(x - last[0], y - last[1]) >= TRACK_STEP_M:
+            self._track.append((x, y))
+        self._track_tip = (x, y)
+        if t >= self._next_track_t - 1e-9:
+            self._log_track()
+            self._next_track_t += TRACK_PERIOD_S
+
+    def _log_track(self) -> None:
+        """The track so far, up to where the vehicle is now."""
+        points = self._track if self._track[-1] == self._track_tip else [*self._track, self._track_tip]
+        xy = np.asarray(points, dtype=float).reshape(-1, 2)
+        z = np.full(len(xy), self._vehicle_z + 0.02)
+        self.rec.log("world/track", rr.LineStrips3D([np.column_stack((xy, z))], colors=[BLUE], radii=[0.02]))
+
     @property
     def next_frame_s(self) -> float:
         """When the next camera frame is to be recorded (s)."""
@@ -708,6 +737,9 @@ class Recorder:
             return
         self._closed = True
         try:
+            if self._track:  # the whole track at the last cycle: the end's time cursor shows it all
+                self.rec.set_time(TIMELINE, duration=self._t_last)
+                self._log_track()
             if summary is not None:
                 text = json.dumps(summary, indent=1, default=str)
                 self.rec.log(
@@ -748,23 +780,25 @@ def chunk_count(path: Path) -> int:
 
 
 def viewer_address(url: str) -> tuple[str, int, bool]:
-    """(host, port, tls) of a Rerun viewer's gRPC URL such as rerun+http://127.0.0.1:9876/proxy.
+    """(host, port, tls) of a Rerun viewer's gRPC URL such as rerun+http://127.0.0.1:9876/relay.
 
     The schemes are Rerun's: ``rerun+http`` (cleartext), ``rerun+https`` and ``rerun`` (TLS); the
-    path is the message proxy's, ``/proxy`` (what ``rr.GrpcSink`` accepts).
+    path is the message relay's, ``/relay`` or ``/proxy`` (what ``rr.GrpcSink`` accepts; a plain
+    ``rerun`` 0.47 prints the first, earlier versions the second), a trailing slash allowed.
 
     Raises:
         ValueError: not such a URL with a host and a port; the message names --connect and url.
     """
     from urllib.parse import urlsplit
 
-    bad = f"--connect {url}: expected a Rerun gRPC URL like {DEFAULT_VIEWER_URL}"
+    bad = f"--connect {url}: expected a Rerun gRPC URL like rerun+http://127.0.0.1:9876/proxy"
     try:
         parts = urlsplit(url)
         host, port = parts.hostname, parts.port  # .port raises ValueError on a bad or out-of-range port
     except ValueError:
         raise ValueError(bad) from None
-    if parts.scheme not in VIEWER_SCHEMES or not host or not port or parts.path.rstrip("/") != "/proxy":
+    relay = parts.path.rstrip("/") in ("/relay", "/proxy")  # rerun 0.47's name, and the one before
+    if parts.scheme not in VIEWER_SCHEMES or not host or not port or not relay:
         raise ValueError(bad)
     return host, port, VIEWER_SCHEMES[parts.scheme]
 
@@ -774,7 +808,7 @@ def check_viewer(url: str, timeout_s: float = VIEWER_CHECK_TIMEOUT_S) -> None:
 
     "Answers" means: it accepts the connection, speaks HTTP/2 (gRPC's transport) and serves an
     empty call of the message proxy's WriteMessages (what ``rr.GrpcSink`` streams with) with
-    ``grpc-status 0`` (see twin/grpc_probe.py). Anything else that listens there (a web server, a
+    ``grpc-status 0`` (see twin/io/grpc_probe.py). Anything else that listens there (a web server, a
     silent socket, another gRPC service) would otherwise pass a TCP check and leave the run
     waiting at the final flush.
 
@@ -782,7 +816,7 @@ def check_viewer(url: str, timeout_s: float = VIEWER_CHECK_TIMEOUT_S) -> None:
         ValueError: a malformed URL, nothing listening there, or something listening that does
             not answer as a Rerun viewer; one line naming --connect and url.
     """
-    from twin.grpc_probe import NoAnswer, WrongAnswer, grpc_call
+    from twin.io.grpc_probe import NoAnswer, WrongAnswer, grpc_call
 
     host, port, tls = viewer_address(url)
     what = "something listens there but does not answer as a Rerun viewer (gRPC over HTTP/2)"

@@ -1,6 +1,6 @@
 """The fluid-force model the twin applies every physics step.
 
-The paper's 3-DOF model (PAPER.md section 2; Fossen's notation) is
+The paper's 3-DOF model (docs/method.md §2; Fossen's notation) is
 
     M nu_dot + C(nu) nu + D nu = tau + tau_d,   M = M_RB + M_A
 
@@ -8,7 +8,7 @@ MuJoCo integrates the rigid body (M_RB and its Coriolis terms) exactly. The
 added mass M_A = diag(a11, a22, a66) is split in two:
 
 * its isotropic part (a_iso = min(a11, a22) on both slides, a66 on the yaw
-  hinge) is joint armature, set by :mod:`twin.world`: exact and implicit;
+  hinge) is joint armature, set by :mod:`twin.physics.world`: exact and implicit;
 * the anisotropic remainder (here the sway added mass m22 - m11 = 3.8 kg) is
   a force -M_A' nu_r_dot - C_A'(nu_r) nu_r computed from the previous step's
   acceleration, written to ``qfrc_applied`` with the damping -D nu_r, the
@@ -16,7 +16,7 @@ added mass M_A = diag(a11, a22, a66) is split in two:
 
 nu_r = nu - nu_c is the velocity relative to the water (uniform current
 nu_c). With no current this is exactly the paper's model: the remainder,
-together with the rigid-body terms, yields C(nu) of PAPER.md section 2.
+together with the rigid-body terms, yields C(nu) of docs/method.md §2.
 A runtime offset (Current.set_offset, Twin.set_current_offset) adds to nu_c
 as a step: to the current's velocity, not to its time derivative.
 MuJoCo's own fluid model stays off so that nothing is counted twice.
@@ -76,14 +76,14 @@ class Current:
 
     The offset (:meth:`set_offset`, zero at construction) is a runtime step, a "current step /
     gust" fault: it adds to the velocity, not to the time derivative (no Froude-Krylov impulse).
-    The native plugin holds it in its state (twin.native.set_current_offset) and adds it the same
+    The native plugin holds it in its state (twin.physics.native.set_current_offset) and adds it the same
     way. ``still`` describes the configured current alone (v0 = A = 0).
     """
 
     def __init__(self, cfg: CurrentConfig) -> None:
         self._v0 = tuple(cfg.velocity_mps)
         self._amp = tuple(cfg.amplitude_mps)
-        self.period_s = float(cfg.period_s)  # what the native plugin takes (twin.native.fluid_config)
+        self.period_s = float(cfg.period_s)  # what the native plugin takes (twin.physics.native.fluid_config)
         self._w = 2.0 * math.pi / cfg.period_s
         self.still = all(v == 0.0 for v in (*self._v0, *self._amp))
         self._offset = (0.0, 0.0)

@@ -1,4 +1,4 @@
-"""Kinematic obstacle motion (PAPER.md sections 5 and 7).
+"""Kinematic obstacle motion (docs/method.md §5, §12.11-§12.12).
 
 An obstacle rests at its start until the vehicle's centre comes within its
 activation distance. From then on it moves with a piecewise-constant velocity

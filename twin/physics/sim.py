@@ -8,13 +8,13 @@ import math
 import mujoco
 import numpy as np
 
-from twin import native
-from twin.fluid import Current, Disturbance, FluidModel
-from twin.native import obstacles as native_obstacles
-from twin.obstacles import MovingObstacle
+from twin.physics import native
+from twin.physics.fluid import Current, Disturbance, FluidModel
+from twin.physics.native import obstacles as native_obstacles
+from twin.physics.obstacles import MovingObstacle
+from twin.physics.world import ARM_ACTUATORS, ARM_JOINTS, VEHICLE_PREFIX, World, build_world
 from twin.rng import component_rng
 from twin.scenario import Scenario
-from twin.world import ARM_ACTUATORS, ARM_JOINTS, VEHICLE_PREFIX, World, build_world
 
 _NONE, _VEHICLE, _WALL, _OBSTACLE = 0, 1, 2, 3
 # A contact that breaks for less than this and resumes belongs to the same episode: soft
@@ -262,7 +262,7 @@ class Twin:
         A step: the water's velocity changes at once, with no Froude-Krylov impulse (the
         offset adds to the current's velocity, not to its time derivative); the vehicle then
         follows through its damping and its added mass. Both fluid paths apply it the same way
-        (twin.fluid.Current.set_offset, twin.native.set_current_offset).
+        (twin.physics.fluid.Current.set_offset, twin.physics.native.set_current_offset).
         """
         vx, vy = float(vx), float(vy)
         if not (math.isfinite(vx) and math.isfinite(vy)):

@@ -11,20 +11,17 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import mujoco
 import numpy as np
 
-from twin import native
-from twin.fluid import AddedMassSplit, Current, Disturbance, FluidModel
-from twin.native import obstacles as native_obstacles
+from twin.physics import native
+from twin.physics.fluid import AddedMassSplit, Current, Disturbance, FluidModel
+from twin.physics.native import obstacles as native_obstacles
 from twin.rng import component_rng
 from twin.scenario import Scenario, check_rigid_inertia
+from twin.scenario.model_file import POOL_XML, VEHICLE_XML, FinParams
 
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
-VEHICLE_XML = MODELS_DIR / "ubvms" / "ubvms.xml"
-POOL_XML = MODELS_DIR / "pool" / "pool.xml"
 VEHICLE_PREFIX = "ubvms/"
 WALL_NAMES = ("wall_east", "wall_west", "wall_north", "wall_south")
 WALL_THICKNESS_M = 0.2
@@ -43,26 +40,6 @@ ARM_ACTUATORS = (*ARM_JOINTS, "gripper")
 
 
 @dataclass(frozen=True)
-class FinParams:
-    """The plant's fin model as compiled: thrust = gain * lagged frequency, at +-lever_arm."""
-
-    gain_n_per_hz: float
-    lever_arm_m: float
-    time_constant_s: float
-    max_hz: float
-
-    @property
-    def max_surge_force_n(self) -> float:
-        """f_u with both fins at max frequency (N)."""
-        return 2.0 * self.gain_n_per_hz * self.max_hz
-
-    @property
-    def max_yaw_moment_nm(self) -> float:
-        """f_r with the fins at +-max frequency (N m)."""
-        return 2.0 * self.gain_n_per_hz * self.max_hz * self.lever_arm_m
-
-
-@dataclass(frozen=True)
 class World:
     """A compiled scenario world and the ids the twin needs."""
 
@@ -73,7 +50,7 @@ class World:
     obstacle_mocap_ids: tuple[int, ...]
     obstacle_body_ids: tuple[int, ...]
     wall_geom_ids: tuple[int, ...]
-    # physics.fluid = "plugin": the plugin instances (twin/native/); None and () otherwise.
+    # physics.fluid = "plugin": the plugin instances (twin/physics/native/); None and () otherwise.
     fluid_instance: int | None = None
     obstacle_instances: tuple[int, ...] = ()
     monitor_instance: int | None = None
@@ -150,9 +127,9 @@ def _add_obstacles(spec: mujoco.MjSpec, sc: Scenario) -> None:
 
 
 def _add_plugins(spec: mujoco.MjSpec, sc: Scenario, seed: int) -> None:
-    """The native plugins (twin/native/): the fluid forces on the hull, one obstacle mover per
+    """The native plugins (twin/physics/native/): the fluid forces on the hull, one obstacle mover per
     obstacle and the contact/divergence monitor, with the seed's random draws as attributes,
-    the same draws as the Python reference (twin/fluid.py, twin/obstacles.py) makes."""
+    the same draws as the Python reference (twin/physics/fluid.py, twin/physics/obstacles.py) makes."""
     mass, izz = vehicle_rigid_inertia()  # the attached vehicle's, stowed (equal to the world's)
     check_rigid_inertia(sc, mass, izz)
     split = AddedMassSplit.from_vehicle(sc.vehicle, mass, izz)

@@ -1,6 +1,6 @@
 # libubvms_plugins: the project's MuJoCo engine plugins (every *.cc in this directory), built by
 # the package's own install (scikit-build-core, pyproject.toml) against the headers and
-# libmujoco of the mujoco wheel in the build environment, installed as twin/native/.
+# libmujoco of the mujoco wheel in the build environment, installed as twin/physics/native/.
 cmake_minimum_required(VERSION 3.18)
 project(ubvms_plugins LANGUAGES NONE)
 
@@ -10,7 +10,7 @@ check_language(CXX)
 if(NOT CMAKE_CXX_COMPILER)
   message(FATAL_ERROR
     "ubvms-twin: no C++ compiler found. The package builds a MuJoCo plugin library "
-    "(twin/native/*.cc) and needs a C++17 compiler: install one (Debian/Ubuntu: "
+    "(twin/physics/native/*.cc) and needs a C++17 compiler: install one (Debian/Ubuntu: "
     "apt-get install g++; macOS: xcode-select --install) or point CXX at it, then reinstall "
     "(pip install -e .).")
 endif()
@@ -58,15 +58,15 @@ add_library(ubvms_plugins SHARED ${UBVMS_PLUGIN_SOURCES})
 target_include_directories(ubvms_plugins PRIVATE "${MUJOCO_INCLUDE_DIR}")
 target_link_libraries(ubvms_plugins PRIVATE "${MUJOCO_LIBRARY}")
 # Plain IEEE arithmetic (no FMA contraction, no fast-math): the plugin must reproduce
-# twin/fluid.py's numbers. Only the plugins' registration and the version function are exported.
+# twin/physics/fluid.py's numbers. Only the plugins' registration and the version function are exported.
 target_compile_options(ubvms_plugins PRIVATE -Wall -Wextra -Wno-unused-parameter
   -ffp-contract=off)
-# twin/native/ -> ../../mujoco in site-packages. The loader only ever loads the library after
+# twin/physics/native/ -> ../../../mujoco in site-packages. The loader only ever loads the library after
 # `import mujoco`, so the dynamic linker finds libmujoco (by its versioned soname) already loaded.
 if(APPLE)
-  set(UBVMS_RPATH "@loader_path/../../mujoco")
+  set(UBVMS_RPATH "@loader_path/../../../mujoco")
 else()
-  set(UBVMS_RPATH "$ORIGIN/../../mujoco")
+  set(UBVMS_RPATH "$ORIGIN/../../../mujoco")
 endif()
 set_target_properties(ubvms_plugins PROPERTIES
   CXX_VISIBILITY_PRESET hidden
@@ -74,5 +74,5 @@ set_target_properties(ubvms_plugins PROPERTIES
   INSTALL_RPATH "${UBVMS_RPATH}")
 
 install(TARGETS ubvms_plugins
-  LIBRARY DESTINATION twin/native
-  RUNTIME DESTINATION twin/native)
+  LIBRARY DESTINATION twin/physics/native
+  RUNTIME DESTINATION twin/physics/native)

@@ -4,11 +4,11 @@ The library is compiled from every ``*.cc`` in this directory by the package's o
 (``pip install -e .`` or ``pip install .``: scikit-build-core runs CMake, ``CMakeLists.txt``
 here) against the headers and libmujoco of the mujoco wheel of the build environment. It
 registers, among others, the passive-force plugin ``ubvms.fluid`` (``fluid.cc``): exactly
-:meth:`twin.fluid.FluidModel.world_force`, added to ``qfrc_passive`` of the vehicle's root
+:meth:`twin.physics.fluid.FluidModel.world_force`, added to ``qfrc_passive`` of the vehicle's root
 joints inside ``mj_step``.
 
 :func:`load` loads it once per process (after checking that it was built against the running
-MuJoCo); :func:`fluid_config` and :func:`add_fluid_plugin` put a :class:`~twin.fluid.FluidModel`
+MuJoCo); :func:`fluid_config` and :func:`add_fluid_plugin` put a :class:`~twin.physics.fluid.FluidModel`
 into an :class:`mujoco.MjSpec`; :func:`set_body_force` and :func:`set_current_offset` write the
 instance's state.
 
@@ -27,10 +27,10 @@ dist_ramp        3 amplitudes of the random sinusoids; dist_rw, dist_rphase: 3 x
 
 State (``nstate`` = ``FLUID_NSTATE`` = 4, zeroed by ``mj_resetData``): ``FLUID_STATE_FU`` the
 body-frame surge force f_u (N), ``FLUID_STATE_FR`` the yaw moment f_r (N m) of
-:meth:`twin.sim.Twin.set_body_force`; ``FLUID_STATE_CURRENT_VX``, ``FLUID_STATE_CURRENT_VY`` the
-current offset (vx, vy) (m/s, world frame) of :meth:`twin.sim.Twin.set_current_offset`, added to
+:meth:`twin.physics.sim.Twin.set_body_force`; ``FLUID_STATE_CURRENT_VX``, ``FLUID_STATE_CURRENT_VY`` the
+current offset (vx, vy) (m/s, world frame) of :meth:`twin.physics.sim.Twin.set_current_offset`, added to
 the current's velocity (not to its time derivative: a step), as
-:meth:`twin.fluid.Current.set_offset`.
+:meth:`twin.physics.fluid.Current.set_offset`.
 
 The body it acts on must be a child of the world, unrotated, with exactly three joints: a slide
 along x, a slide along y, then a hinge about z (``models/ubvms/ubvms.xml``'s ``hull``).
@@ -52,7 +52,7 @@ import mujoco
 import numpy as np
 
 if TYPE_CHECKING:
-    from twin.fluid import FluidModel
+    from twin.physics.fluid import FluidModel
 
 __all__ = [
     "FLUID_INSTANCE",
@@ -129,7 +129,7 @@ def _version_text(v: int) -> str:
 
 def _candidates() -> list[Path]:
     """Where the library may be, in order: $UBVMS_PLUGIN_LIBRARY; beside this file (a normal
-    install, whose wheel puts it in twin/native/); the files the installed distribution recorded
+    install, whose wheel puts it in twin/physics/native/); the files the installed distribution recorded
     (an editable install: scikit-build-core installs compiled files into site-packages while
     this package's Python files stay in the source tree)."""
     env = os.environ.get(LIBRARY_ENV)
@@ -142,7 +142,7 @@ def _candidates() -> list[Path]:
         dists = []
     for dist in dists:
         for f in dist.files or ():
-            if f.name == _LIB_NAME and f.parent.as_posix() == "twin/native":
+            if f.name == _LIB_NAME and f.parent.as_posix() == "twin/physics/native":
                 found.append(Path(str(dist.locate_file(f))).resolve())
     return list(dict.fromkeys(found))
 

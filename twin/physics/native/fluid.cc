@@ -1,11 +1,11 @@
 // ubvms.fluid: the paper's fluid forces on the vehicle's planar root joints, as a MuJoCo
-// passive-force plugin. It computes exactly twin/fluid.py's FluidModel.world_force (that file
+// passive-force plugin. It computes exactly twin/physics/fluid.py's FluidModel.world_force (that file
 // documents the model: added-mass remainder from the previous step's acceleration, linear
 // damping, Munk moment, uniform current with its time derivative and the Froude-Krylov term
 // a_iso * a_c, the paper's sinusoidal disturbance and its band-limited random part) and adds
 // it to qfrc_passive of the slide x, slide y and yaw hinge of the body the instance acts on.
 //
-// Attributes (config key/value, numbers space-separated; twin.native.fluid_config makes them
+// Attributes (config key/value, numbers space-separated; twin.physics.native.fluid_config makes them
 // from a FluidModel):
 //   body            root body whose joints it drives (optional when the instance is attached
 //                   to that body: <body><plugin instance="..."/></body>, MjSpec body.plugin)
@@ -21,7 +21,7 @@
 //   dist_w          3 angular frequencies (rad/s)                             default 0 0 0
 //   dist_phase      3 phases (rad)                                            default 0 0 0
 //   dist_ramp       3 amplitudes of each random sinusoid, per axis (N, N, N m) default 0 0 0
-//   dist_rw         3 x N random frequencies (rad/s), axis-major (N = 24 in twin/fluid.py);
+//   dist_rw         3 x N random frequencies (rad/s), axis-major (N = 24 in twin/physics/fluid.py);
 //                   required when a dist_ramp entry is non-zero
 //   dist_rphase     3 x N random phases (rad), same layout
 // State (nstate = 4, zeroed on reset), written from Python via data.plugin_state:
@@ -31,7 +31,7 @@
 //              the current's velocity v_c(t), not to its time derivative: a step (a gust) has
 //              no Froude-Krylov impulse, and the added-mass remainder sees the vehicle's own
 //              acceleration. While both are 0 the current is computed as without them (no add),
-//              as twin/fluid.py Current does.
+//              as twin/physics/fluid.py Current does.
 
 #include <mujoco/mjplugin.h>
 #include <mujoco/mujoco.h>
@@ -86,8 +86,8 @@ class Fluid {
   }
 
  private:
-  // twin/fluid.py FluidModel.world_force, operation for operation; (ox, oy) is the current
-  // offset of twin/fluid.py Current.set_offset.
+  // twin/physics/fluid.py FluidModel.world_force, operation for operation; (ox, oy) is the current
+  // offset of twin/physics/fluid.py Current.set_offset.
   void WorldForce(mjtNum t, mjtNum psi, mjtNum xd, mjtNum yd, mjtNum r, mjtNum xdd, mjtNum ydd,
                   mjtNum f_u, mjtNum f_r, mjtNum ox, mjtNum oy, mjtNum out[3]) const {
     const mjtNum c = std::cos(psi), s = std::sin(psi);
@@ -119,7 +119,7 @@ class Fluid {
     out[2] = mz;
   }
 
-  // twin/fluid.py Disturbance.__call__: tau_d (N, N, N m), body frame.
+  // twin/physics/fluid.py Disturbance.__call__: tau_d (N, N, N m), body frame.
   void Disturbance(mjtNum t, mjtNum tau[3]) const {
     for (int k = 0; k < 3; ++k) {
       tau[k] = dist_on_ ? amp_[k] * std::sin(w_[k] * t + phase_[k]) : 0.0;
@@ -186,7 +186,7 @@ bool Fluid::Init(const mjModel* m, int instance, std::string* error) {
     *error = "attribute 'current_period' = " + Show(period) + ": must be > 0";
     return false;
   }
-  cw_ = 2.0 * kPi / period;  // as twin/fluid.py Current: 2.0 * math.pi / period_s
+  cw_ = 2.0 * kPi / period;  // as twin/physics/fluid.py Current: 2.0 * math.pi / period_s
   still_ = v0_[0] == 0 && v0_[1] == 0 && camp_[0] == 0 && camp_[1] == 0;
 
   // Disturbance.

@@ -1,6 +1,6 @@
-// ubvms.obstacle and ubvms.monitor: the twin's per-step Python work (twin/sim.py Twin.step:
+// ubvms.obstacle and ubvms.monitor: the twin's per-step Python work (twin/physics/sim.py Twin.step:
 // obstacle motion, contact episodes, divergence check) inside MuJoCo, so that the loop can call
-// mj_step(m, d, nstep=N) with nothing in Python per step. twin/native/obstacles.py builds the
+// mj_step(m, d, nstep=N) with nothing in Python per step. twin/physics/native/obstacles.py builds the
 // attributes and reads the states; both plugins are model-level instances (attached to no
 // element) with the passive capability and write no forces.
 //
@@ -17,7 +17,7 @@
 // bit after every step.)
 //
 // ---------------------------------------------------------------------------------------------
-// ubvms.obstacle: one instance per obstacle; twin/obstacles.py MovingObstacle, operation for
+// ubvms.obstacle: one instance per obstacle; twin/physics/obstacles.py MovingObstacle, operation for
 // operation (no FMA contraction: CMakeLists.txt compiles with -ffp-contract=off, and the
 // pragmas below say so again for a standalone build).
 //   At rest at `start` until the vehicle's centre (the x/y slide joints' qpos) comes within
@@ -49,7 +49,7 @@
 // time starts again from the rest state, so it is idempotent). Once a step has advanced it, or
 // at another time (RK4's intermediate stages), `compute` does nothing, as Python does nothing
 // inside mj_step. (That mj_forward's kinematics see mocap_pos as mj_resetData left it, the
-// body's pos; twin/world.py puts the body at the start position, which is where the update puts
+// body's pos; twin/physics/world.py puts the body at the start position, which is where the update puts
 // it at any t with dt = 0, so this is Twin.reset's state.)
 // The obstacles know nothing of the monitor: after a velocity-bound divergence (where Twin.step
 // raises before moving them) they move on for the rest of a chunk of steps.

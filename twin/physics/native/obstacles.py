@@ -1,11 +1,11 @@
-"""Python side of the ``ubvms.obstacle`` and ``ubvms.monitor`` plugins (twin/native/obstacles.cc).
+"""Python side of the ``ubvms.obstacle`` and ``ubvms.monitor`` plugins (twin/physics/native/obstacles.cc).
 
 The plugins do inside ``mj_step`` what Twin.step does in Python after every step: move each
-obstacle exactly as twin/obstacles.py MovingObstacle.update (``ubvms.obstacle``, one instance
+obstacle exactly as twin/physics/obstacles.py MovingObstacle.update (``ubvms.obstacle``, one instance
 per obstacle), and count contact episodes and check the vehicle's velocity bounds exactly as
 Twin._count_contacts and Twin.step (``ubvms.monitor``, one instance). Both are model-level
 instances (attached to no element); the library must be loaded before a spec using them is
-compiled (twin.native.load()).
+compiled (twin.physics.native.load()).
 
 This module makes their attributes (config dicts of strings), adds them to an MjSpec and reads
 their states. Layouts (obstacles.cc's header comment has the whole story):
@@ -38,14 +38,14 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
-from twin.native import load, plugin_slot
+from twin.physics.native import load, plugin_slot
 from twin.scenario import ObstacleConfig
 
 OBSTACLE_PLUGIN = "ubvms.obstacle"
 MONITOR_PLUGIN = "ubvms.monitor"
 
-# The twin's defaults (twin/world.py VEHICLE_PREFIX, twin/sim.py CONTACT_GAP_S and DIVERGED_*);
-# the plugins have the same defaults.
+# The twin's defaults (twin/physics/world.py VEHICLE_PREFIX, twin/physics/sim.py CONTACT_GAP_S
+# and DIVERGED_*); the plugins have the same defaults.
 X_JOINT, Y_JOINT, YAW_JOINT = "ubvms/x", "ubvms/y", "ubvms/yaw"
 VEHICLE_BODY = "ubvms/hull"
 CONTACT_GAP_S = 1.0
@@ -205,7 +205,7 @@ def monitor_config(
     y_joint: str = Y_JOINT,
     yaw_joint: str = YAW_JOINT,
 ) -> dict[str, str]:
-    """The ``ubvms.monitor`` attributes. ``wall_geoms``: the walls' geom names (twin/world.py
+    """The ``ubvms.monitor`` attributes. ``wall_geoms``: the walls' geom names (twin/physics/world.py
     WALL_NAMES, in World.wall_geom_ids order); ``obstacle_bodies``: the obstacles' body names
     (in World.obstacle_body_ids order: the per-obstacle counts follow it); ``vehicle_body``: the
     body whose root identifies the vehicle's geoms (Twin.__init__'s hull)."""

@@ -1,9 +1,9 @@
-// Shared by the plugins of libubvms_plugins (every *.cc in twin/native/ is compiled into it).
+// Shared by the plugins of libubvms_plugins (every *.cc in twin/physics/native/ is compiled into it).
 //
 // Each plugin file registers its plugins from its own mjPLUGIN_LIB_INIT(<distinct name>) and
 // should start it with `if (!ubvms::RuntimeMatchesHeaders("<plugin name>")) return;`, so that a
 // library loaded into a MuJoCo other than the one it was compiled against registers nothing
-// (the Python loader, twin/native/__init__.py, refuses such a library before that with a clear
+// (the Python loader, twin/physics/native/__init__.py, refuses such a library before that with a clear
 // error; this is the second line of defence for a plain mj_loadPluginLibrary).
 
 #ifndef UBVMS_TWIN_NATIVE_UBVMS_PLUGINS_H_

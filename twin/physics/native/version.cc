@@ -1,4 +1,4 @@
-// Library-level exports for the Python loader (twin/native/__init__.py): the MuJoCo version the
+// Library-level exports for the Python loader (twin/physics/native/__init__.py): the MuJoCo version the
 // library was compiled against (checked against mujoco.mj_version() before anything else), and
 // the registry slot of a plugin by name (to tell which plugin a model's instance is).
 

@@ -1,10 +1,10 @@
 """Open an MJCF that uses the twin's native plugins in MuJoCo's viewer.
 
-    python -m twin.native.view [MJCF]            # default: models/ubvms/scene.xml
-    python -m twin.native.view --check [MJCF]    # load, compile, step 1 s; no window
+    python -m twin.physics.native.view [MJCF]            # default: models/ubvms/scene.xml
+    python -m twin.physics.native.view --check [MJCF]    # load, compile, step 1 s; no window
 
 MuJoCo's own ``python -m mujoco.viewer --mjcf ...`` cannot open such a file: it does not know
-the ``ubvms.*`` plugins. This loads the plugin library first (:func:`twin.native.load`).
+the ``ubvms.*`` plugins. This loads the plugin library first (:func:`twin.physics.native.load`).
 """
 
 from __future__ import annotations
@@ -15,9 +15,8 @@ from pathlib import Path
 
 import mujoco
 
-from twin import native
-
-SCENE_XML = Path(__file__).resolve().parents[2] / "models" / "ubvms" / "scene.xml"
+from twin.physics import native
+from twin.scenario.model_file import SCENE_XML
 
 
 def compile_model(path: Path) -> mujoco.MjModel:
@@ -27,7 +26,9 @@ def compile_model(path: Path) -> mujoco.MjModel:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m twin.native.view", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m twin.physics.native.view", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("mjcf", nargs="?", type=Path, default=SCENE_XML, help=f"default: {SCENE_XML}")
     parser.add_argument(
         "--check", action="store_true", help="load, compile and step 1 s without opening a window"
@@ -38,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         model = compile_model(args.mjcf)
     except (native.PluginLibraryError, ValueError) as exc:
-        print(f"twin.native.view: {' '.join(str(exc).split())}", file=sys.stderr)
+        print(f"twin.physics.native.view: {' '.join(str(exc).split())}", file=sys.stderr)
         return 1
     if args.check:
         data = mujoco.MjData(model)
