@@ -2,14 +2,16 @@
 vehicle's software, each from its own generator split from the seed:
 
 - camera (``CameraFaults``): frames lost on the link, frames late (out of order), a blackout
-  window, the marker partly covered (rendered camera); applied in twin/sensing.py PoseSensing;
+  window, the marker partly covered (rendered camera); applied in twin/run/instruments.py PoseSensing;
 - sonar (``SonarFaults``): whole scans lost, clutter echoes, a blind sector, a stuck head;
-  applied in twin/sensing.py ObstacleSensing, on pings (scanning) or scans (ideal);
+  applied in twin/run/instruments.py ObstacleSensing, on pings (scanning) or scans (ideal);
 - fins (``FinFaults``): a fin stuck at a frequency, thrust lost by a factor; applied to the
-  commands the twin's fin actuators get (twin/loop.py);
+  commands the twin's fin actuators get (twin/run/loop.py);
 - water (``WaterFaults``): a current step or gust, through Twin.set_current_offset;
 - solver (``SolverFaults``): an iteration limit, NaN in the parameters, a solve slower than Ts;
-  handed to the autopilot as a ``controllers.autopilot.SolveFault`` per solve.
+  a ``SolveFault`` per solve, applied by ``FaultyNmpc``, a wrapper around the autopilot's NMPC
+  with the NMPC's own interface (the autopilot's fallback and safe stop, which a real vehicle
+  needs, handle what comes out).
 
 A fault that is off draws nothing and changes nothing: a scenario without ``[faults]`` runs bit
 for bit as before. ``figures()`` gives summary.json's ``faults.injected``: for each fault that
@@ -19,10 +21,13 @@ is on, how often it fired.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from controllers.autopilot import SolveFault
+from controllers.autopilot import AutopilotConfig, NmpcFactory
+from controllers.nmpc import Nmpc, NmpcResult
 from twin.rng import component_rng
 from twin.scenario import FaultsConfig, Window
 
@@ -327,8 +332,20 @@ class ActuatorFaults:
         return {"fins": fins, "water": water}
 
 
+@dataclass(frozen=True)
+class SolveFault:
+    """A fault of one NMPC solve on the vehicle's computer: ``limited``: the solve is cut at the
+    injected iteration limit; ``nan``: a NaN reaches the solve's parameters (the state
+    estimate); ``solve_s``: the solve takes this long (s), past the deadline Ts; None: as long
+    as it takes."""
+
+    limited: bool = False
+    nan: bool = False
+    solve_s: float | None = None
+
+
 class SolverFaultInjector:
-    """The NMPC's faults, one ``SolveFault`` per solve (the autopilot calls it)."""
+    """The NMPC's faults, one ``SolveFault`` per solve (``FaultyNmpc`` asks before each)."""
 
     def __init__(self, cfg: FaultsConfig, seed: int) -> None:
         self.cfg = cfg.solver
@@ -368,3 +385,75 @@ class SolverFaultInjector:
                 "solves": self.slow,
             }
         return out
+
+
+class FaultyNmpc:
+    """An NMPC with the scenario's solver faults, behind the NMPC's own interface (``reset``,
+    ``solve``, ``warm_start``): the autopilot's planner solves with it as with the NMPC itself,
+    and its fallback and safe stop handle what comes out.
+
+    Before each solve the injector draws the solve's fault at the vehicle's time ``clock()``
+    (s): an iteration-limited solve runs on a copy of the NMPC built with that limit, from the
+    same warm start; a NaN reaches the state estimate; a slow solve reports ``slow_solve_s`` as
+    its time on the vehicle's computer (``NmpcResult.computer_time_s``).
+    """
+
+    def __init__(self, nmpc: Nmpc, injector: SolverFaultInjector, clock: Callable[[], float]) -> None:
+        self.inner = nmpc
+        self.injector = injector
+        self.clock = clock
+        limit = injector.max_iter
+        # The solver a limited solve uses: the same problem, cut at the injected iteration limit.
+        self._limited = Nmpc(replace(nmpc.cfg, max_iter=int(limit)), nmpc.model, nmpc.fins) if limit else None
+
+    @property
+    def warm_start(self) -> np.ndarray:
+        """The NMPC's warm start (see controllers.nmpc.Nmpc)."""
+        return self.inner.warm_start
+
+    @warm_start.setter
+    def warm_start(self, z: np.ndarray) -> None:
+        self.inner.warm_start = z
+
+    def reset(self) -> None:
+        """Forget the warm start."""
+        self.inner.reset()
+
+    def solve(
+        self,
+        x0: np.ndarray,
+        d_hat: np.ndarray,
+        u_prev: np.ndarray,
+        xref: np.ndarray,
+        obstacles_now: np.ndarray,
+        obstacles_pred: np.ndarray,
+        r_th: np.ndarray,
+        use_prior: bool,
+    ) -> NmpcResult:
+        """One solve with this cycle's fault (controllers.nmpc.Nmpc.solve's arguments)."""
+        fault = self.injector(self.clock())
+        nmpc = self.inner
+        if fault.limited and self._limited is not None:
+            nmpc = self._limited
+            nmpc.warm_start = self.inner.warm_start  # the same warm start, cut at the limit
+        if fault.nan:
+            x0 = x0.copy()
+            x0[0] = math.nan
+        res = nmpc.solve(x0, d_hat, u_prev, xref, obstacles_now, obstacles_pred, r_th, use_prior)
+        if nmpc is not self.inner:
+            self.inner.warm_start = nmpc.warm_start
+        if fault.solve_s is not None:
+            res = replace(res, computer_time_s=fault.solve_s)
+        return res
+
+
+def faulty_nmpc(injector: SolverFaultInjector, clock: Callable[[], float]) -> NmpcFactory | None:
+    """What builds the autopilot's NMPC with the injector's faults (None when it injects none:
+    the autopilot's own NMPC, untouched). ``clock()`` gives the vehicle's time at each solve."""
+    if not injector.any:
+        return None
+
+    def make(config: AutopilotConfig) -> FaultyNmpc:
+        return FaultyNmpc(Nmpc(config.nmpc, config.model, config.fins), injector, clock)
+
+    return make

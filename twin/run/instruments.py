@@ -7,7 +7,7 @@ reports every obstacle in range; a scanning sonar's pings are placed in the worl
 the vehicle believes at each ping's time (a real system has nothing better), and a finished
 scan is handed on as anonymous world-frame detections.
 
-Neither touches the vehicle's software: twin/loop.py hands the measurements to the autopilot.
+Neither touches the vehicle's software: twin/run/loop.py hands the measurements to the autopilot.
 The truth enters here only for the figures (pose error, false tracks).
 """
 
@@ -24,10 +24,10 @@ from sensors.camera import CameraParams, OverheadCamera
 from sensors.ideal import IdealPoseCamera, IdealSonar
 from sensors.measurements import PoseMeasurement
 from sensors.sonar import Ping, ScanningSonar, SonarDetector
-from twin.faults import CameraFaultInjector, SonarFaultInjector
+from twin.physics.sim import Twin
 from twin.rng import component_rng
+from twin.run.faults import CameraFaultInjector, SonarFaultInjector
 from twin.scenario import Scenario
-from twin.sim import Twin
 
 # A new track whose first detection is farther than this from every true obstacle is false.
 FALSE_TRACK_DISTANCE_M = 1.0

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+
+from twin.scenario import ARM_RANGES
 
 
 @dataclass
@@ -62,3 +65,139 @@ def stats(values: list[float] | np.ndarray, keys: tuple[str, ...]) -> dict[str, 
         else:
             raise KeyError(k)
     return out
+
+
+def timeseries_columns(n_obstacles: int, arm_joints: tuple[str, ...] = tuple(ARM_RANGES)) -> list[str]:
+    """Column names of the time series (docs/cli.md); the arm's joints last."""
+    cols = [
+        "t",
+        "x", "y", "psi", "u", "v", "r",
+        "x_meas", "y_meas", "psi_meas",
+        "u_hat", "v_hat", "r_hat",
+        "tau_du", "tau_dv", "tau_dr",
+        "tau_du_hat", "tau_dv_hat", "tau_dr_hat",
+        "x_ref", "y_ref", "psi_ref", "s", "cross_track",
+        "f_u", "f_r", "fin_left_hz", "fin_right_hz",
+        "nmpc_ms", "nmpc_ok",
+    ]  # fmt: skip
+    for i in range(n_obstacles):
+        cols += [
+            f"obs{i}_{k}"
+            for k in ("x", "y", "vx", "vy", "x_est", "y_est", "vx_est", "vy_est", "r_th", "clearance")
+        ]
+    cols += [f"arm_{j}" for j in arm_joints]  # last, so that no earlier column moves
+    return cols
+
+
+class RunLog:
+    """What a run records: one time-series row per control cycle (:meth:`cycle`), and the
+    figures summary.json sums them up in (:meth:`summary`).
+
+    Args:
+        tw: the twin (the truth: disturbance, obstacles, arm, contacts).
+        path: the truth's path (the controller keeps its own).
+        gate_m: how near a track must be to a true obstacle to be its estimate in the time series.
+        arm_joints: the manipulator's joints, the last columns.
+    """
+
+    def __init__(self, tw: Any, path: Any, gate_m: float, arm_joints: tuple[str, ...]) -> None:
+        self.tw, self.path, self.gate_m = tw, path, gate_m
+        self.n_obstacles = len(tw.scenario.obstacles)
+        self.columns = timeseries_columns(self.n_obstacles, arm_joints)
+        self.rows: list[list[float]] = []
+        self.solve_ms: list[float] = []
+        self.failures = 0
+        self.waiting = 0  # control cycles without a pose yet (the fins stay off)
+        self.cross: list[float] = []
+        self.travelled = 0.0
+        self._prev_xy = tuple(tw.truth()[:2])
+
+    def _track_of(self, obstacle_xy: np.ndarray, tracks: dict[int, Any]) -> Any:
+        """The track nearest a true obstacle (within the gate), for the time series only."""
+        best, best_d = None, self.gate_m
+        for oid in tracks:
+            d = float(np.hypot(*(tracks[oid][0] - obstacle_xy)))
+            if d <= best_d:
+                best, best_d = oid, d
+        return tracks[best] if best is not None else None
+
+    def cycle(self, tick: Any, cmd: Any, clearance: np.ndarray) -> list[float]:
+        """One control cycle: the truth at the tick, the command answering it (and the estimates
+        behind it), the last sampled clearance to each obstacle (m); returns the row."""
+        plan, truth, t = cmd.plan, tick.truth, tick.t
+        self.waiting += not np.all(np.isfinite(cmd.pose_measured))
+        solved = plan.solved is not None
+        if solved:
+            self.solve_ms.append((plan.solve_time_s or 0.0) * 1000.0)
+            self.failures += not plan.solved
+        self.cross.append(abs(tick.cross_track_m))
+        self.travelled += math.hypot(truth[0] - self._prev_xy[0], truth[1] - self._prev_xy[1])
+        self._prev_xy = (truth[0], truth[1])
+        tw = self.tw
+        xr, yr, pr = self.path.point(tick.s)
+        obs_true = tw.obstacle_states()
+        ms = (plan.solve_time_s or 0.0) * 1000.0 if solved else math.nan
+        ok = float(plan.solved) if solved else math.nan
+        row = [
+            t, *truth, *cmd.pose_measured, *cmd.velocity, *tw.disturbance_now(), *cmd.disturbance,
+            xr, yr, pr, tick.s, tick.cross_track_m, *cmd.wrench, *cmd.fin_hz, ms, ok,
+        ]  # fmt: skip
+        for i in range(self.n_obstacles):
+            tr = self._track_of(obs_true[i, :2], cmd.tracks)
+            est = [*tr[0], *tr[1], tr[2]] if tr is not None else [math.nan] * 5
+            row += [*obs_true[i], *est, clearance[i]]
+        row += [*tw.arm_positions()]
+        self.rows.append(row)
+        return row
+
+    def summary(
+        self,
+        *,
+        status: str,
+        reached: bool,
+        divergence: Any,
+        sim_s: float,
+        wall_s: float,
+        monitor: SafetyMonitor,
+        seed: int,
+        sensors: dict,
+        injected: dict,
+        health: Any,
+    ) -> dict:
+        """summary.json (docs/cli.md): ``status`` "completed", "diverged" or "stopped";
+        ``divergence`` the PhysicsDiverged that ended the run, or None; ``health`` what the
+        autopilot did about faults (None for a controller without one)."""
+        tw = self.tw
+        has_obstacles = self.n_obstacles > 0
+        return {
+            "success": bool(reached and monitor.collisions == 0),
+            "reached_goal": bool(reached),
+            "status": status,
+            "diverged_at_s": None if divergence is None else float(divergence.time_s),
+            "divergence": None if divergence is None else divergence.reason,
+            "collisions": int(monitor.collisions),
+            "contacts": int(tw.contact_counts["obstacles"] + tw.contact_counts["walls"]),
+            "clearance_m": float(monitor.min_clearance_m) if has_obstacles else None,
+            "travelled_m": float(self.travelled),
+            "path_length_m": float(self.path.length),
+            "cross_track_m": stats(self.cross, ("mean", "rms", "max")),
+            "nmpc_ms": stats(self.solve_ms, ("median", "p95", "max")),
+            "nmpc_failures": int(self.failures),
+            # Solves whose measured time on this machine exceeded Ts (a machine figure, like
+            # nmpc_ms: late only with controller.enforce_wall_deadline).
+            "nmpc_overruns": int(getattr(health, "wall_overruns", 0)) if health is not None else None,
+            "sim_s": float(sim_s),
+            "wall_s": float(wall_s),
+            "realtime_factor": float(sim_s / wall_s) if wall_s > 0 else None,
+            "seed": int(seed),
+            "scenario": tw.scenario.scenario.name,
+            "sensors": {**sensors, "control_cycles_without_pose": int(self.waiting)},
+            "faults": {
+                "injected": injected,
+                "autopilot": (
+                    {k: v for k, v in health.as_dict().items() if k != "wall_overruns"}
+                    if health is not None
+                    else None
+                ),
+            },
+        }
