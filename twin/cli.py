@@ -5,13 +5,16 @@
     twin study STUDY.toml [--out DIR] [--workers N] [--seeds N] [--ray [ADDRESS]] [--record]
     twin plot DIR
     twin bench-env SCENARIO.toml [--episodes N] [--first-seed S] [--policy NAME] [--set key=value ...]
+    twin keys [PREFIX]
+    twin --version
 
 ``run`` runs the paper's closed loop headless and writes DIR/summary.json,
 DIR/timeseries.csv and DIR/recording.rrd (Rerun; ``--no-record`` skips it,
 ``--connect`` streams it live to a viewer). ``bench-env`` scores the learning environment's
 baseline policies (twin/env.py: the paper's autopilot and a random one) over N seeds.
 ``drive`` is an open-loop drive: it holds the given fin frequencies and prints where the
-vehicle went. Exit codes: 0 after a completed
+vehicle went. ``keys`` prints the scenario keys (all, or those under a prefix) with their
+defaults, allowed values and meanings (docs/scenarios.md's table). Exit codes: 0 after a completed
 run whatever its outcome, 2 bad input (one line), 1 internal error.
 """
 
@@ -27,7 +30,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from twin.outputs import (
+from twin.io.outputs import (
     OutputDir,
     check_output_path,
     summary_text,
@@ -124,7 +127,7 @@ def _out_flag(text: str | None, default: Path) -> Path:
 
 
 def _cmd_drive(args: argparse.Namespace) -> int:
-    from twin.sim import PhysicsDiverged, Twin
+    from twin.physics.sim import PhysicsDiverged, Twin
 
     sc = load_scenario(args.scenario, _parse_sets(args.set))
     tw = Twin(sc)
@@ -174,8 +177,6 @@ class _SimProgress:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from twin.loop import ClosedLoop
-
     sets = _parse_sets(args.set)
     # Read once: the recording carries the very text the run was loaded from.
     scenario_text = read_input_file(args.scenario, "scenario")
@@ -184,12 +185,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     check_output_path(out, RUN_OUTPUTS)
     record = not args.no_record
     if args.connect is not None:
-        from twin.recording import DEFAULT_VIEWER_URL, check_viewer
+        from twin.io.recording import DEFAULT_VIEWER_URL, check_viewer
 
         try:
             check_viewer(args.connect or DEFAULT_VIEWER_URL)
         except ValueError as exc:
             raise ScenarioError(str(exc)) from None
+    from twin.run.loop import ClosedLoop  # the vehicle's software (CasADi, SciPy): after the checks
+
     loop = ClosedLoop(sc, seed=args.seed)  # builds the world: a scenario error comes before any output
     staged = OutputDir(out, RUN_OUTPUTS)  # from here on, any failure leaves nothing behind
     progress = None
@@ -197,7 +200,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         progress = _SimProgress(sc.scenario.duration_s) if sys.stderr.isatty() else None
         recorder = None
         if record or args.connect is not None:
-            from twin.recording import Recorder
+            from twin.io.recording import Recorder
 
             recorder = Recorder(
                 sc,
@@ -284,9 +287,11 @@ def _cmd_bench_env(args: argparse.Namespace) -> int:
             f"--first-seed {args.first_seed} --episodes {args.episodes}: seeds beyond {SEED_MAX}"
         )
     policies = twin_env.POLICIES if args.policy == "all" else (args.policy,)
+    task = gym_env.task
     print(
-        f"scenario {gym_env.task.scenario.scenario.name}: {args.episodes} episodes a policy, "
-        f"seeds {seeds[0]}-{seeds[-1]}, Ts {gym_env.task.ts_s:g} s",
+        f"scenario {task.scenario.scenario.name}: {args.episodes} episodes a policy, "
+        f"seeds {seeds[0]}-{seeds[-1]}, Ts {task.ts_s:g} s, maximum return {task.n_steps} "
+        f"(one per control cycle of the {task.scenario.scenario.duration_s:g} s run)",
         flush=True,
     )
     try:
@@ -297,8 +302,31 @@ def _cmd_bench_env(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_keys(args: argparse.Namespace) -> int:
+    import difflib
+
+    from twin.scenario.table import settings_rows, table_row
+
+    rows = settings_rows()
+    prefix = args.prefix.rstrip(".")
+    chosen = [r for r in rows if not prefix or r[0] == prefix or r[0].startswith(prefix + ".")]
+    if not chosen:
+        names = sorted({r[0] for r in rows} | {r[0].rsplit(".", 1)[0] for r in rows})
+        near = difflib.get_close_matches(prefix, names, n=1, cutoff=0.6)
+        hint = f" (did you mean {near[0]}?)" if near else ""
+        sections = ", ".join(sorted({r[0].split(".")[0] for r in rows}))
+        raise ScenarioError(
+            f"twin keys {shown(args.prefix)}: no scenario key is it or starts with it{hint}; "
+            f"sections: {sections}"
+        )
+    print("| key | default | allowed | meaning |\n|---|---|---|---|")
+    for r in chosen:
+        print(table_row(r))
+    return 0
+
+
 def _cmd_plot(args: argparse.Namespace) -> int:
-    from twin.plot import cmd_plot
+    from twin.io.plot import cmd_plot
 
     return cmd_plot(args)
 
@@ -320,6 +348,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="twin", description="UBVMS digital twin")
+    parser.add_argument("--version", action="version", version=f"twin {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     run = sub.add_parser("run", help="run the closed loop headless")
     run.add_argument("scenario", help="scenario TOML file")
@@ -408,7 +437,22 @@ def build_parser() -> argparse.ArgumentParser:
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key"
     )
     bench.set_defaults(func=_cmd_bench_env)
+    keys = sub.add_parser("keys", help="the scenario keys: default, allowed values, meaning")
+    keys.add_argument(
+        "prefix", nargs="?", default="", help="a section, table or key, e.g. controller or sensors.sonar"
+    )
+    keys.set_defaults(func=_cmd_keys)
     return parser
+
+
+def _version() -> str:
+    """The installed package's version (ubvms-twin)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("ubvms-twin")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown (not installed)"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -416,7 +460,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     previous = None
-    if args.command != "plot":  # run, drive and study step MuJoCo
+    if args.command not in ("plot", "keys"):  # run, drive, study and bench-env step MuJoCo
         try:
             _check_gl()
         except ScenarioError as exc:
@@ -435,6 +479,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("twin: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader of stdout went away (twin keys | head): nothing to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

@@ -6,7 +6,7 @@
 
 One episode is one ``twin run`` with a policy in the autopilot's place: the same world, the
 same sensors (ideal or realistic, the scenario's), disturbance, moving obstacles and faults,
-stepped by the same scheduler (twin.loop.ClosedLoop.episode). The vehicle's estimators stay:
+stepped by the same scheduler (twin.run.loop.ClosedLoop.episode). The vehicle's estimators stay:
 the ESO (velocity and disturbance) and the sonar's Kalman tracks, configured by the scenario's
 ``[controller]`` section. The policy takes their output and decides the fin frequencies, which
 are held over one control period Ts.
@@ -23,7 +23,7 @@ are held over one control period Ts.
   ``obstacles_valid`` (K,) 1 for a track; ``path_ahead`` (P, 2) points of the path ahead of
   the believed pose in its body frame (m). With ``privileged=True``, ``truth`` [x, y, psi, u,
   v, r] and ``truth_obstacles`` (n, 4) [x, y, vx, vy] are added (the simulator's truth).
-- **reward** per step (README "Learning environments" gives the formula): path following at
+- **reward** per step (docs/environments.md gives the formula): path following at
   the desired speed shaped with ``dm_control.utils.rewards.tolerance``, minus a penalty for a
   step with a safety violation; at the goal the rest of the episode's steps are paid at 1.
 - **end**: the goal (discount 0), a safety violation with ``terminate_on_collision``
@@ -49,13 +49,15 @@ from dm_control.utils import rewards
 from dm_env import specs
 
 from controllers.autopilot import Autopilot, Command, Estimate, Health, Plan, Planner, carry_pose
-from twin.faults import SolverFaultInjector
-from twin.loop import ClosedLoop, RunResult, Tick, autopilot_config, control_steps
+from twin.physics.sim import Twin, keep_mujoco_warnings
+from twin.run.clocks import Tick
+from twin.run.config import autopilot_config, control_steps
+from twin.run.faults import FaultyNmpc, SolverFaultInjector, faulty_nmpc
+from twin.run.loop import ClosedLoop, RunResult
 from twin.scenario import SEED_MAX, Scenario, ScenarioError, load_scenario, shown
-from twin.sim import Twin, keep_mujoco_warnings
 
 # dm_control's import routes MuJoCo's warnings to absl's log (stderr); the twin keeps them for
-# its divergence messages and prints nothing (README "CLI"), with or without this module.
+# its divergence messages and prints nothing (docs/cli.md), with or without this module.
 keep_mujoco_warnings()
 
 SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
@@ -70,7 +72,7 @@ SEED_SPACE = 2**31 - 1  # episode seeds drawn by an environment's own generator
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """The reward's shape (README "Learning environments"): the cross-track error's tolerance
+    """The reward's shape (docs/environments.md): the cross-track error's tolerance
     (m: reward 1 within ``cross_track_bound_m``, 0.1 at ``cross_track_margin_m`` beyond it), the
     along-path speed's (m/s: 1 within ``speed_bound_mps`` of the desired speed, 0.1 at the
     margin, default the desired speed itself), both Gaussian, and the penalty of a step in
@@ -87,13 +89,13 @@ class TwinPhysics(Physics):
     """dm_control's Physics on a Twin's own MjModel and MjData (shared, not copied).
 
     ``step(n)`` advances the bound episode n physics steps, a whole control period, with its
-    sensor events, obstacles and faults in between (twin.loop), never a bare ``mj_step``;
+    sensor events, obstacles and faults in between (twin.run.loop), never a bare ``mj_step``;
     ``reset`` and ``after_reset`` leave the data to the twin, whose reset places the vehicle,
     the obstacles and the fluid plugin's state. ``render()`` defaults to the overhead camera.
     """
 
     def reset(self, keyframe_id: int | None = None) -> None:
-        """Nothing: the task's ``initialize_episode`` resets the twin (twin.sim.Twin.reset)."""
+        """Nothing: the task's ``initialize_episode`` resets the twin (twin.physics.sim.Twin.reset)."""
 
     def after_reset(self) -> None:
         """Nothing: the twin's reset ran its own forward passes (an extra one would change the
@@ -182,7 +184,7 @@ class UbvmsTask(control.Task):
         self.episode_seed: int | None = None
         self._probe = Twin(sc)  # the compiled world of the scenario's seed: fins, model, timestep
         self.fins = self._probe.world.fins
-        self.config = autopilot_config(sc, self.fins)
+        self.config = autopilot_config(sc)
         self.ts_s = self.config.nmpc.ts_s
         self.slots = self.config.obstacle_slots
         self.n_obstacles = len(sc.obstacles)
@@ -501,7 +503,15 @@ class AutopilotPolicy:
     def __init__(self, env: Any) -> None:
         self.task = _task_of(env)
         sc = self.task.scenario
-        self.planner = Planner(self.task.config, sc.path.waypoints, sc.path.desired_speed_mps)
+        # The observation's time, the solver faults' clock (a cell, not self: the planner keeps
+        # the NMPC's factory, and a reference back to the policy would make a cycle).
+        self._now = [0.0]
+        # The scenario's solver faults, drawn afresh each episode (reset): the NMPC is built
+        # once, its fault injector replaced.
+        self._faults = SolverFaultInjector(sc.faults, sc.scenario.seed)
+        now = self._now
+        make = faulty_nmpc(self._faults, lambda: now[0])
+        self.planner = Planner(self.task.config, sc.path.waypoints, sc.path.desired_speed_mps, make_nmpc=make)
         self.plan: Plan | None = None  # the last cycle's
         self.reset()
 
@@ -515,8 +525,9 @@ class AutopilotPolicy:
         task = self.task
         if seed is None:
             seed = task.episode_seed if task.episode_seed is not None else task.scenario.scenario.seed
-        faults = SolverFaultInjector(task.scenario.faults, seed)
-        self.planner.solve_faults = faults if faults.any else None
+        self._faults = SolverFaultInjector(task.scenario.faults, seed)
+        if self._faults.any and isinstance(self.planner.nmpc, FaultyNmpc):
+            self.planner.nmpc.injector = self._faults
         self.planner.health = Health()
         self.planner.reset()
         self.plan = None
@@ -530,7 +541,7 @@ class AutopilotPolicy:
         t = float(obs["time"][0])
         if self._last_t is None or t <= self._last_t:
             self.reset()  # the first call, or the time went back: a new episode, its seed now
-        self._last_t = t
+        self._last_t = self._now[0] = t
         est = estimate_from_observation(obs, self.task.config.use_eso)
         if est is not None:  # before the first pose the fins stay off, as the autopilot's
             self._freqs, self.plan = self.planner.plan(t, est, self._tau)
