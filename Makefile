@@ -4,15 +4,15 @@ VENV := .venv
 BIN := $(VENV)/bin
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test test-fast lint bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-# The install compiles the MuJoCo plugin library (twin/native/, scikit-build-core + CMake): a
+# The install compiles the MuJoCo plugin library (twin/physics/native/, scikit-build-core + CMake): a
 # change to its sources rebuilds it.
-NATIVE_SOURCES := $(wildcard twin/native/*.cc twin/native/*.h) twin/native/CMakeLists.txt
+NATIVE_SOURCES := $(wildcard twin/physics/native/*.cc twin/physics/native/*.h) twin/physics/native/CMakeLists.txt
 
 $(VENV)/.installed: $(BIN)/python pyproject.toml $(NATIVE_SOURCES)
 	$(BIN)/python -m pip install --quiet -e .
@@ -29,6 +29,12 @@ test: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q
+
+# The quick loop: every test not marked slow (the full closed loops), in a few minutes.
+test-fast: $(VENV)/.installed-test
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/python -m pytest -q -m "not slow"
 
 lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .
