@@ -1,13 +1,13 @@
 <!--
   Test pool: floor, four walls, water surface, an overhead camera looking straight down, lights.
   The numbers here are the defaults (a 14 x 10 x 2 m pool centred on the paper's curved path);
-  twin/world.py resizes floor, walls, surface and camera to the scenario's [pool] section.
+  twin/physics/world.py resizes floor, walls, surface and camera to the scenario's [pool] section.
   Sources: README.md beside this file.
 -->
 <mujoco model="pool">
   <compiler angle="radian" autolimits="true"/>
   <!-- Euler integrates joint damping implicitly; MuJoCo's fluid model stays off (density 0):
-       twin/fluid.py applies the paper's fluid forces. -->
+       twin/physics/fluid.py applies the paper's fluid forces. -->
   <option timestep="0.002" integrator="Euler" density="0" viscosity="0"/>
   <visual>
     <headlight diffuse="0.5 0.5 0.5" ambient="0.35 0.35 0.35" specular="0 0 0"/>

@@ -1,12 +1,12 @@
-<!-- The UBVMS alone in open water, for viewing: `python -m twin.native.view` (it loads the twin's
+<!-- The UBVMS alone in open water, for viewing: `python -m twin.physics.native.view` (it loads the twin's
      plugin library, then opens MuJoCo's viewer on this file). The twin composes the vehicle into
-     models/pool/ instead (twin/world.py).
-     The water is the "ubvms.fluid" plugin (twin/native/fluid.cc, the native twin/fluid.py) with
-     the default scenario's vehicle (scenarios/paper_curve_1obs.toml, twin/scenario.py: m11 = 57.5
+     models/pool/ instead (twin/physics/world.py).
+     The water is the "ubvms.fluid" plugin (twin/physics/native/fluid.cc, the native twin/physics/fluid.py) with
+     the default scenario's vehicle (scenarios/paper_curve_1obs.toml, twin/scenario/: m11 = 57.5
      = the rigid mass, so a11 = 0 = a_iso, the slides' armature in ubvms.xml; a22 = m22 - m11 =
      3.8 kg; Munk coefficient m22 - m11), no current, disturbance off: pushed, the vehicle glides
      and stops as the damping says. The instance names its body: ubvms.xml, included here, is
-     also attached by twin/world.py, which adds its own instance. -->
+     also attached by twin/physics/world.py, which adds its own instance. -->
 <mujoco model="ubvms scene">
   <include file="ubvms.xml"/>
   <extension>

@@ -3,7 +3,7 @@
   (He, Dong, Wang, Wang, Sensors 2023, 23, 7061). Planar (3-DOF) MuJoCo model.
   Every number is sourced in README.md beside this file.
   The fluid forces (damping, sway added mass, Munk moment, current, disturbance)
-  are not in this file: twin/fluid.py applies them every physics step.
+  are not in this file: twin/physics/fluid.py applies them every physics step.
 -->
 <mujoco model="ubvms">
   <compiler angle="radian" autolimits="true"/>
@@ -44,7 +44,7 @@
   <worldbody>
     <body name="hull" childclass="ubvms">
       <!-- Planar root, as the paper's 3-DOF model: world slide x, slide y, hinge z. Armature on
-           the hinge is yaw added mass; twin/world.py sets both armatures from the scenario's
+           the hinge is yaw added mass; twin/physics/world.py sets both armatures from the scenario's
            m11 and m33 at compile time (the values here are the paper's). -->
       <joint name="x" type="slide" axis="1 0 0" armature="0"/>
       <joint name="y" type="slide" axis="0 1 0" armature="0"/>
