@@ -38,7 +38,7 @@ SENSOR_SETS = {
 
 
 def _twin_run(path: Path, overrides: dict, seed: int) -> tuple[int, float, float]:
-    from twin.loop import ClosedLoop
+    from twin.run.loop import ClosedLoop
     from twin.scenario import load_scenario
 
     sc = load_scenario(path, overrides)

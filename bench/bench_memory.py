@@ -85,7 +85,7 @@ def alive() -> dict[str, int]:
     """Objects of finished runs still in memory, counted among gc's tracked objects (nothing is
     collected): open GL contexts, the camera's views and cameras, renderers, worlds."""
     from sensors.camera import OverheadCamera, _View
-    from twin.sim import Twin
+    from twin.physics.sim import Twin
 
     counts = {"gl_open": 0, "views": 0, "cameras": 0, "renderers": 0, "twins": 0}
     for o in gc.get_objects():

@@ -36,7 +36,7 @@ IDEAL = {"sensors.camera.mode": '"ideal"', "sensors.sonar.mode": '"ideal"'}
 
 def record(scenario: str | Path, seed: int = 0, nc: int = 1) -> tuple[list[tuple], object]:
     """The solve() arguments of one closed loop (ideal sensors, IPOPT), and its AutopilotConfig."""
-    from twin.loop import ClosedLoop
+    from twin.run.loop import ClosedLoop
     from twin.scenario import load_scenario
 
     sc = load_scenario(scenario, {**IDEAL, "controller.nc": str(nc), "controller.solver": '"ipopt"'})

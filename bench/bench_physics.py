@@ -6,8 +6,8 @@ All loops run in this process on the same scenario, interleaved, best of ``--rep
 
 * bare ``mj_step``: MuJoCo alone on the world without any fluid force (the vehicle in a
   vacuum), in chunks of 10 steps (``mj_step(nstep=10)``);
-* python: ``physics.fluid = "python"``, the reference: twin/fluid.py's force and
-  twin/obstacles.py's motion in Python around every single ``mj_step``;
+* python: ``physics.fluid = "python"``, the reference: twin/physics/fluid.py's force and
+  twin/physics/obstacles.py's motion in Python around every single ``mj_step``;
 * plugin, chunks of 10: ``physics.fluid = "plugin"`` (the default): the fluid forces, obstacle
   motion, contact episodes and divergence checks inside MuJoCo, advanced 10 steps a call, which
   is what the closed loop does between two 50 Hz metrics samples;

@@ -37,9 +37,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import ModuleType
 
-import twin.sensing as sensing
+import twin.run.instruments as sensing
 from twin import load_scenario
-from twin.loop import ClosedLoop
+from twin.run.loop import ClosedLoop
 
 ROOT = Path(__file__).resolve().parent.parent
 BASELINE = "5d20e96"  # the last revision before the sensors' cost was cut
@@ -94,7 +94,7 @@ def load_baseline(rev: str) -> tuple[ModuleType, ModuleType] | None:
 
 @contextlib.contextmanager
 def sensors_of(camera: ModuleType, sonar: ModuleType, **camera_params: object) -> Iterator[None]:
-    """twin/sensing.py builds its sensors from these modules while in the block (its camera
+    """twin/run/instruments.py builds its sensors from these modules while in the block (its camera
     parameters with ``camera_params`` on top)."""
     names = {"OverheadCamera": camera, "CameraParams": camera, "ScanningSonar": sonar, "SonarDetector": sonar}
     saved = {n: getattr(sensing, n) for n in names}

@@ -20,8 +20,8 @@ import time
 from pathlib import Path
 
 from twin import load_scenario
-from twin.loop import ClosedLoop
-from twin.recording import Recorder, chunk_count, rerun_cli
+from twin.io.recording import Recorder, chunk_count, rerun_cli
+from twin.run.loop import ClosedLoop
 
 RERUN_CLI = rerun_cli() or "rerun"
 

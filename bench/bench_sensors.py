@@ -16,7 +16,7 @@ import argparse
 import time
 
 from twin import load_scenario
-from twin.loop import ClosedLoop
+from twin.run.loop import ClosedLoop
 
 IDEAL = {"sensors.camera.mode": '"ideal"', "sensors.sonar.mode": '"ideal"'}
 REALISTIC = {"sensors.camera.mode": '"rendered"', "sensors.sonar.mode": '"scanning"'}

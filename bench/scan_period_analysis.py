@@ -30,7 +30,7 @@ if str(ROOT) not in sys.path:
 
 def analyse(scenario: str, period: float, seed: int, overrides: dict[str, str]) -> dict:
     """One run and what its time series says (see the module docstring)."""
-    from twin.loop import ClosedLoop
+    from twin.run.loop import ClosedLoop
     from twin.scenario import load_scenario
 
     ov = {

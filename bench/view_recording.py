@@ -2,13 +2,17 @@
 
 Usage:
     python bench/view_recording.py RECORDING.rrd [--png OUT.png] [--width 1920] [--height 1080]
-        [--timeout 240] [--chromium /usr/bin/chromium] [--disable-gpu]
+        [--timeout 240] [--chromium /usr/bin/chromium] [--disable-gpu] [--time S [--timeline NAME]]
 
 What it does, as a new user would: serves the file with the installed Rerun CLI
 (`rerun --serve-web RECORDING.rrd --bind 127.0.0.1`), opens the printed web-viewer URL
-(`http://127.0.0.1:WEB/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3AGRPC%2Fproxy`) in headless Chromium
+(`http://127.0.0.1:WEB/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3AGRPC%2Frelay`) in headless Chromium
 (driven by Playwright; WebGL2 on SwiftShader, since the machine has no GPU), waits until the
-recording is shown in full and writes a screenshot of the whole viewer.
+recording is shown in full and writes a screenshot of the whole viewer. With ``--time S`` the
+time cursor is set to S seconds on the ``sim_time`` timeline (``--timeline`` for another one) and
+paused there before the screenshot, through the viewer's own control API
+(``WebHandle.viewer_control``, the request ``rerun.Viewer.set_time`` sends); without it the
+cursor stays where the viewer puts it (the end of the data).
 
 What it measures, in seconds from the moment the page is opened:
   * app started: the viewer's Wasm is running (``window._handle`` exists);
@@ -42,6 +46,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import json
 import os
 import signal
 import socket
@@ -96,6 +101,19 @@ PROBE_JS = """() => {
         frames: window.__frames || 0,
         centerText: shown ? center.innerText : null,
     };
+}"""
+
+# Set the time cursor: the viewer-control request as canonical protobuf JSON (rerun 0.47's own
+# rerun.Viewer.set_time sends the same); returns the response, or why it could not.
+SET_TIME_JS = """(request) => {
+    const h = window._handle;
+    if (!h || typeof h.viewer_control !== "function") return "error: this viewer has no viewer_control";
+    try {
+        const response = h.viewer_control(request);
+        return typeof response === "string" ? response : JSON.stringify(response);
+    } catch (e) {
+        return "error: " + e;
+    }
 }"""
 
 POLL_S = 2.0  # between two looks at the viewer's state
@@ -276,7 +294,7 @@ def free_port() -> int:
 
 def rerun_cli() -> str:
     """The `rerun` of this interpreter's environment, else the one on PATH."""
-    from twin.recording import rerun_cli as find
+    from twin.io.recording import rerun_cli as find
 
     found = find()
     if not found:
@@ -344,7 +362,7 @@ def start_server(rrd: Path, log: io.BufferedWriter) -> tuple[subprocess.Popen[by
             time.sleep(0.2)
     else:
         raise RuntimeError("rerun did not open its ports within 60 s")
-    proxy = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+    proxy = f"rerun+http://127.0.0.1:{grpc_port}/relay"  # what rerun 0.47 serves (/proxy before)
     return proc, f"http://127.0.0.1:{web_port}/?url={urllib.parse.quote(proxy, safe='')}"
 
 
@@ -384,8 +402,27 @@ class Timings:
     loaded: float | None = None
 
 
+def set_time(page: Any, timeline: str, seconds: float) -> str:
+    """Pause the viewer's time cursor at ``seconds`` on ``timeline``; the viewer's response."""
+    request = {
+        "set_time_cursor": {
+            "timeline": {"name": timeline},
+            "time": {"time": round(seconds * 1e9)},  # a duration timeline counts nanoseconds
+            "play_state": "PLAY_STATE_PAUSED",
+        }
+    }
+    response = str(page.evaluate(SET_TIME_JS, json.dumps(request)))
+    if response.startswith("error"):
+        raise RuntimeError(f"setting the time cursor to {seconds:g} s on {timeline}: {response}")
+    return response
+
+
 def watch(
-    page: Any, timeout_s: float, expected: dict[str, tuple[int, int]] | None, t0: float
+    page: Any,
+    timeout_s: float,
+    expected: dict[str, tuple[int, int]] | None,
+    t0: float,
+    cursor: tuple[str, float] | None = None,
 ) -> tuple[Timings, bytes | None, str]:
     """Poll the viewer until the recording is shown in full; return timings, last screenshot, status."""
     times = Timings()
@@ -446,7 +483,12 @@ def watch(
                 time.sleep(POLL_S)
             continue
 
-        # All data is in: wait for two screenshots in a row that agree.
+        # All data is in: the time cursor where it was asked for, then two screenshots in a row
+        # that agree.
+        if cursor is not None:
+            answer = set_time(page, *cursor)
+            print(f"[{elapsed():6.1f} s] time cursor at {cursor[1]:g} s on {cursor[0]}: {answer}")
+            cursor = None
         taken = elapsed()
         new = page.screenshot(timeout=SCREENSHOT_TIMEOUT_MS)
         if shot is not None:
@@ -498,7 +540,8 @@ def run(args: argparse.Namespace) -> int:
                     t0 = time.monotonic()
                     page.goto(url, wait_until="commit")
                     try:
-                        times, shot, status = watch(page, args.timeout, expected, t0)
+                        cursor = (args.timeline, args.time) if args.time is not None else None
+                        times, shot, status = watch(page, args.timeout, expected, t0, cursor)
                     except Exception:
                         # The page asks for Google fonts, which the resolver rules refuse: no error here.
                         for line in [e for e in errors if "ERR_NAME_NOT_RESOLVED" not in e][-5:]:
@@ -549,6 +592,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--disable-gpu", action="store_true", help="software compositing in Chromium (WebGL stays on)"
     )
+    parser.add_argument("--time", type=float, help="seconds on the timeline to set the time cursor to")
+    parser.add_argument("--timeline", default="sim_time", help="the timeline of --time (default sim_time)")
     args = parser.parse_args(argv)
 
     def interrupted(signum: int, _frame: FrameType | None) -> None:
