@@ -25,8 +25,8 @@ from sensors.camera import (
     marker_pattern,
     overhead_scene,
 )
+from twin.physics.sim import Twin
 from twin.scenario import load_scenario
-from twin.sim import Twin
 
 
 def _twin(name: str, overrides: dict | None = None) -> Twin:
@@ -77,6 +77,7 @@ def test_marker_geoms_are_the_dictionary_marker() -> None:
         ("pool_line", {"obstacles.0.position_m": "[-1.5, -1.5]"}),
     ],
 )
+@pytest.mark.slow
 def test_pose_error_over_random_poses(scenario: str, overrides: dict | None) -> None:
     """The issue's bar: RMS below 1 cm and 1 degree over at least 50 random poses at the default
     resolution (measured: 0.3 mm / 0.17 deg in the 14 x 13 m pool)."""

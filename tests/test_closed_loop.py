@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import ROOT, run_twin
 
-from twin.loop import ClosedLoop, timeseries_columns
+from twin.run.loop import ClosedLoop, timeseries_columns
 from twin.scenario import load_scenario
 
 SUMMARY_KEYS = {
@@ -26,6 +26,7 @@ def one_obstacle_run() -> dict:
     return ClosedLoop(load_scenario(ROOT / "scenarios" / "paper_curve_1obs.toml"), seed=0).run().summary
 
 
+@pytest.mark.slow
 def test_paper_curve_1obs_succeeds(one_obstacle_run: dict) -> None:
     """The whole method on the scenario's realistic sensors: the pose from rendered frames, the
     obstacle from a scanning sonar."""
@@ -70,14 +71,14 @@ def test_missed_frames_make_the_eso_coast() -> None:
     with the input the autopilot applied itself."""
     from controllers.autopilot import Autopilot
     from sensors.camera import CameraParams, OverheadCamera
-    from twin.loop import autopilot_config
-    from twin.sensing import PoseSensing
-    from twin.sim import Twin
+    from twin import autopilot_config
+    from twin.physics.sim import Twin
+    from twin.run.instruments import PoseSensing
 
     sc = load_scenario(ROOT / "scenarios" / "paper_curve_1obs.toml")
     tw = Twin(sc)
     tw.reset(0)
-    ap = Autopilot(autopilot_config(sc, tw.world.fins), sc.path.waypoints, sc.path.desired_speed_mps)
+    ap = Autopilot(autopilot_config(sc), sc.path.waypoints, sc.path.desired_speed_mps)
     ps = PoseSensing(sc, tw, seed=0)
     ps.capture(0.0, tw.truth())
     for m in ps.deliver(0.05):
@@ -100,6 +101,7 @@ def test_missed_frames_make_the_eso_coast() -> None:
     np.testing.assert_allclose(ap.last_pose, tw.truth()[:3], atol=0.005)  # still the last real pose
 
 
+@pytest.mark.slow
 def test_same_seed_same_summary(one_obstacle_run: dict) -> None:
     again = ClosedLoop(load_scenario(ROOT / "scenarios" / "paper_curve_1obs.toml"), seed=0).run().summary
     assert {k: v for k, v in again.items() if k not in WALL_KEYS} == {
@@ -107,8 +109,9 @@ def test_same_seed_same_summary(one_obstacle_run: dict) -> None:
     }
 
 
+@pytest.mark.slow
 def test_without_avoidance_the_crossing_obstacle_collides() -> None:
-    """Guards the scenario: it must be a real conflict (PAPER.md section 7)."""
+    """Guards the scenario: it must be a real conflict (docs/method.md §12.29)."""
     sc = load_scenario(
         ROOT / "scenarios" / "paper_curve_1obs.toml", {"controller.q_c": "0", "controller.q_cp": "0"}
     )
@@ -116,6 +119,7 @@ def test_without_avoidance_the_crossing_obstacle_collides() -> None:
     assert s["collisions"] >= 1
 
 
+@pytest.mark.slow
 def test_twin_run_writes_summary_and_timeseries(tmp_path) -> None:
     out = tmp_path / "run"
     res = run_twin("run", "scenarios/pool_line.toml", "--out", str(out), "--seed", "3")

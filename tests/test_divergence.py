@@ -19,11 +19,11 @@ import mujoco
 import pytest
 from conftest import ROOT
 
-import twin.sim
-from twin.loop import ClosedLoop, RunResult
-from twin.outputs import summary_text
+import twin.physics.sim
+from twin.io.outputs import summary_text
+from twin.physics.sim import DIVERGED_SPEED_MPS, PhysicsDiverged, Twin
+from twin.run.loop import ClosedLoop, RunResult
 from twin.scenario import Scenario, load_scenario
-from twin.sim import DIVERGED_SPEED_MPS, PhysicsDiverged, Twin
 
 DURATION_S = 3.0
 
@@ -67,7 +67,7 @@ def test_mujoco_prints_and_writes_nothing(
     # dm_control's import installs its own warning handler; twin.env puts the twin's back.
     importlib.import_module("twin.env")
 
-    assert mujoco.get_mju_user_warning() is twin.sim._keep_warning  # installed at import
+    assert mujoco.get_mju_user_warning() is twin.physics.sim._keep_warning  # installed at import
     monkeypatch.chdir(tmp_path)
     check_diverged_summary(ClosedLoop(divergent()).run())
     tw = Twin(pool_line())
@@ -77,7 +77,7 @@ def test_mujoco_prints_and_writes_nothing(
         tw.step()
     assert info.value.reason.startswith("MuJoCo: Nan, Inf or huge value in QACC at DOF")
     assert info.value.time_s == pytest.approx(0.1) and tw.time < 0.1  # before MuJoCo's reset
-    assert "unstable" in twin.sim.mujoco_messages()[-1]
+    assert "unstable" in twin.physics.sim.mujoco_messages()[-1]
     out, _ = capfd.readouterr()
     assert "unstable" not in out and "WARNING" not in out
     assert list(tmp_path.iterdir()) == []

@@ -24,7 +24,7 @@ from dm_env import test_utils
 from gymnasium.utils.env_checker import check_env
 
 import twin.env as te
-from twin.loop import ClosedLoop
+from twin.run.loop import ClosedLoop
 from twin.scenario import ScenarioError, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -41,6 +41,7 @@ class DmEnvConformance(test_utils.EnvironmentTestMixin, unittest.TestCase):
         return te.load(LINE, random=0, overrides=SHORT)
 
 
+@pytest.mark.slow
 def test_gymnasium_check_env_on_a_registered_scenario():
     assert "ubvms/paper_curve_1obs-v0" in gymnasium.registry
     assert set(te.SHIPPED_IDS) == {f"ubvms/{p.stem}-v0" for p in (ROOT / "scenarios").glob("*.toml")}
@@ -64,6 +65,7 @@ def _episode(env, policy, seed):
     return out, np.array(rewards), term, info
 
 
+@pytest.mark.slow
 def test_same_seed_same_episode_and_other_seeds_differ():
     env = te.GymEnv(LINE, overrides={"scenario.duration_s": 4.0})  # rendered camera, ideal sonar
     a = _episode(env, te.RandomPolicy(env, seed=5), 11)
@@ -95,6 +97,7 @@ def test_same_seed_same_episode_and_other_seeds_differ():
     ],
     ids=["paper-sensors", "faults"],
 )
+@pytest.mark.slow
 def test_autopilot_policy_is_twin_run_to_the_bit(overrides):
     sc = load_scenario(CURVE, overrides)
     ref = ClosedLoop(sc, seed=4).run()
@@ -197,6 +200,7 @@ def test_reward_penalises_violations_and_collision_can_end_the_episode():
     stop.close()
 
 
+@pytest.mark.slow
 def test_autopilot_policy_beats_random_and_the_goal_pays_the_rest():
     over = {"sensors.camera.mode": "ideal"}
     env = te.GymEnv(LINE, overrides=over)
@@ -247,6 +251,7 @@ def test_bad_input_is_refused_clearly(tmp_path):
     env.close()
 
 
+@pytest.mark.slow
 def test_bench_env_cli_prints_each_policy(tmp_path):
     cmd = [sys.executable, "-m", "twin.cli", "bench-env", str(LINE), "--episodes", "2"]
     cmd += ["--set", "scenario.duration_s=6", "--set", "sensors.camera.mode=ideal"]
@@ -254,6 +259,9 @@ def test_bench_env_cli_prints_each_policy(tmp_path):
     assert out.returncode == 0, out.stderr
     lines = {ln.split()[0]: ln.split() for ln in out.stdout.splitlines() if ln.split()}
     assert {"autopilot", "random"} <= set(lines)
+    # 6 s at Ts 0.2 s: 30 control cycles, each paying at most 1
+    assert "maximum return 30 (one per control cycle of the 6 s run)" in out.stdout, out.stdout
+    assert all(float(lines[p][2]) <= 30.0 for p in ("autopilot", "random"))
     bad = subprocess.run(
         [sys.executable, "-m", "twin.cli", "bench-env", str(tmp_path / "none.toml")],
         capture_output=True,
@@ -264,6 +272,7 @@ def test_bench_env_cli_prints_each_policy(tmp_path):
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "none.toml" in bad.stderr
 
 
+@pytest.mark.slow
 def test_gymnasium_wrappers_for_learning_libraries():
     """A flat Box observation and a [-1, 1] action, as most learning libraries want them,
     from Gymnasium's own wrappers; an episode left running is closed at exit (no warning)."""

@@ -1,4 +1,4 @@
-"""The extended state observers (PAPER.md section 4) against an independent integration of the paper's model.
+"""The extended state observers (docs/method.md §4) against an independent integration of the paper's model.
 
 The truth is the paper's 3-DOF model written out again here (not taken from controllers.model) and
 integrated with scipy's solve_ivp under the paper's disturbance; its pose is sampled at 50 Hz and fed
@@ -49,7 +49,7 @@ def f_r(t: float) -> float:
 
 
 def paper_rhs(t: float, s: np.ndarray, yaw_dist: bool = True) -> list[float]:
-    """PAPER.md section 2 written out independently of controllers.model: d/dt [x, y, psi, u, v, r]."""
+    """docs/method.md §2 written out independently of controllers.model: d/dt [x, y, psi, u, v, r]."""
     _, _, psi, u, v, r = s
     du, dv, dr = tau_d(t, yaw_dist)
     return [
@@ -241,7 +241,7 @@ def test_yaw_lag_is_the_linear_observers() -> None:
     """The printed-gain yaw estimate is the linearised observer's lagged copy of the truth, no worse.
 
     Gain 0.82 and lag 0.645 rad at 0.09 rad/s give correlation cos(lag) = 0.80 over whole periods, as
-    PAPER.md expects; the 60 s window [60, 120] s is 0.86 of a period, over which the same estimate
+    docs/method.md §4.5 expects; the 60 s window [60, 120] s is 0.86 of a period, over which the same estimate
     correlates at 0.73. The shortfall is the window, not the observer.
     """
     h = linear_response(PRINTED, 2)

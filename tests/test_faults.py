@@ -1,4 +1,4 @@
-"""Faults at run time ([faults], twin/faults.py): each one fires, the run survives, summary.json
+"""Faults at run time ([faults], twin/run/faults.py): each one fires, the run survives, summary.json
 counts it, and its effect goes the way the fault says.
 
 Real closed loops on ``paper_curve_2obs`` cut short, with the study's sensors (the ideal camera on
@@ -18,8 +18,8 @@ import pytest
 from conftest import ROOT, run_twin
 
 from sensors.sonar import ScanningSonar
-from twin.faults import ActuatorFaults, in_sector
-from twin.loop import ClosedLoop
+from twin.run.faults import ActuatorFaults, in_sector
+from twin.run.loop import ClosedLoop
 from twin.scenario import Scenario, load_scenario
 from twin.study import load_study
 
@@ -58,6 +58,7 @@ def binomial_ok(k: int, n: int, p: float, z: float = 4.0) -> bool:
 
 
 # ------------------------------------------------------------------------------- no fault
+@pytest.mark.slow
 def test_no_fault_changes_nothing() -> None:
     """All keys written at their defaults run bit for bit as no [faults] at all; nothing fired."""
     a, _, sa = run(8.0)
@@ -76,6 +77,7 @@ def test_no_fault_changes_nothing() -> None:
 
 
 # ------------------------------------------------------------------------------- camera
+@pytest.mark.slow
 def test_dropped_frames_fire_binomially_and_make_the_path_error_no_smaller() -> None:
     p, duration = 0.8, 30.0
     s, _, _ = run(duration, camera__drop_probability=p)
@@ -95,6 +97,7 @@ def test_dropped_frames_fire_binomially_and_make_the_path_error_no_smaller() -> 
     assert means == sorted(means), means
 
 
+@pytest.mark.slow
 def test_late_frames_arrive_after_newer_ones_and_are_dropped() -> None:
     s, _, _ = run(20.0, camera__latency_spike_probability=0.3, camera__latency_spike_s=0.35)
     late = s["faults"]["injected"]["camera"]["latency_spike"]["frames_late"]
@@ -106,6 +109,7 @@ def test_late_frames_arrive_after_newer_ones_and_are_dropped() -> None:
     assert late - 4 <= stale <= late
 
 
+@pytest.mark.slow
 def test_blackout_loses_its_frames_and_stops_the_fins_past_the_pose_timeout() -> None:
     s, _, ts = run(16.0, camera__blackout_window_s=[10.0, 13.0])
     assert s["faults"]["injected"]["camera"]["blackout"]["frames_lost"] == 30  # 10.0, ..., 12.9
@@ -122,6 +126,7 @@ def test_blackout_loses_its_frames_and_stops_the_fins_past_the_pose_timeout() ->
 
 
 # ------------------------------------------------------------------------------- sonar
+@pytest.mark.slow
 def test_missed_scans_blind_the_vehicle() -> None:
     s, _, _ = run(45.0, sonar__miss_probability=1.0)
     lost = s["faults"]["injected"]["sonar"]["missed_scans"]["scans_lost"]
@@ -132,6 +137,7 @@ def test_missed_scans_blind_the_vehicle() -> None:
     assert s["clearance_m"] < clear["clearance_m"]  # no tracks: no evasion
 
 
+@pytest.mark.slow
 def test_clutter_makes_false_tracks_at_its_rate() -> None:
     lam = 3.0
     s, _, _ = run(30.0, sonar__clutter_per_scan=lam)
@@ -142,6 +148,7 @@ def test_clutter_makes_false_tracks_at_its_rate() -> None:
     assert s["sensors"]["sonar"]["false_tracks"] > clean["sensors"]["sonar"]["false_tracks"]
 
 
+@pytest.mark.slow
 def test_blind_sector_blanks_the_pings_whose_head_angle_is_in_it() -> None:
     sector = (-45.0, 45.0)
     s, loop, _ = run(12.0, sonar__blind_sector_deg=list(sector))
@@ -156,6 +163,7 @@ def test_blind_sector_blanks_the_pings_whose_head_angle_is_in_it() -> None:
     assert in_sector(math.radians(180.0), (45.0, -45.0)) and not in_sector(0.0, (45.0, -45.0))
 
 
+@pytest.mark.slow
 def test_stuck_head_holds_the_angle_and_delays_the_scans() -> None:
     s, loop, _ = run(20.0, sonar__stuck_window_s=[5.0, 10.0])
     free, _, _ = run(20.0)
@@ -180,6 +188,7 @@ def test_fin_command_closed_form() -> None:
     assert act.fin_command(2.0, 3.0, -9.0, 2.0) == (0.25, -1.0)  # the left fin stuck at 0.5 Hz
 
 
+@pytest.mark.slow
 def test_stuck_fin_and_thrust_loss_reach_the_actuators() -> None:
     s, loop, ts = run(20.0, fins__stuck_fin="right", fins__stuck_from_s=4.0)
     right = loop.tw.data.ctrl[loop.tw._fin_act[1]]
@@ -199,6 +208,7 @@ def test_stuck_fin_and_thrust_loss_reach_the_actuators() -> None:
     assert np.mean(np.abs(ts["fin_left_hz"])) > 1.2 * np.mean(np.abs(run(12.0)[2]["fin_left_hz"]))
 
 
+@pytest.mark.slow
 def test_current_step_pushes_the_vehicle_off_the_path() -> None:
     s, loop, ts = run(20.0, water__current_step_mps=[0.0, 0.15], water__current_step_window_s=[5.0, 15.0])
     assert s["faults"]["injected"]["water"]["current_step"]["active_s"] == pytest.approx(10.0, abs=TS)
@@ -208,6 +218,7 @@ def test_current_step_pushes_the_vehicle_off_the_path() -> None:
 
 
 # ------------------------------------------------------------------------------- solver
+@pytest.mark.slow
 def test_iteration_limit_fails_solves_and_the_fins_stop_past_the_limit() -> None:
     s, _, ts = run(15.0, solver__max_iter=1, solver__max_iter_window_s=[5.0, 10.0])
     h = health(s)
@@ -222,6 +233,7 @@ def test_iteration_limit_fails_solves_and_the_fins_stop_past_the_limit() -> None
     assert s["status"] == "completed"
 
 
+@pytest.mark.slow
 def test_nan_parameters_fail_their_solves_and_fall_back() -> None:
     s, _, ts = run(15.0, solver__nan_probability=0.2)
     h = health(s)
@@ -230,6 +242,7 @@ def test_nan_parameters_fail_their_solves_and_fall_back() -> None:
     assert np.all(np.isfinite(ts["fin_left_hz"])) and np.all(np.isfinite(ts["fin_right_hz"]))
 
 
+@pytest.mark.slow
 def test_slow_solves_miss_the_deadline() -> None:
     s, _, _ = run(15.0, solver__slow_probability=0.2)
     h = health(s)
@@ -242,6 +255,7 @@ def test_slow_solves_miss_the_deadline() -> None:
 
 
 # ------------------------------------------------------------------------------- the rest
+@pytest.mark.slow
 def test_the_same_seed_gives_the_same_faulty_run() -> None:
     faults = dict(camera__drop_probability=0.5, sonar__clutter_per_scan=2.0, solver__nan_probability=0.1)
     a, _, sa = run(12.0, 3, **faults)
@@ -278,6 +292,7 @@ def test_bad_fault_settings_exit_2_with_one_line(setting: str, message: str) -> 
     assert len(lines) == 1 and message in lines[0], res.stderr
 
 
+@pytest.mark.slow
 def test_a_study_can_grid_any_fault_key(tmp_path: Path) -> None:
     study = tmp_path / "grid.toml"
     study.write_text(

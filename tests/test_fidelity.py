@@ -1,4 +1,4 @@
-"""The twin against an independent integration of the paper's 3-DOF model (PAPER.md section 2).
+"""The twin against an independent integration of the paper's 3-DOF model (docs/method.md §2).
 
 The reference is scipy's solve_ivp on eq. 1-3 written out here, from the paper's
 numbers, sharing no code with the twin, integrated in continuous time (the twin

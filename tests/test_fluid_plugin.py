@@ -1,7 +1,7 @@
-"""The native fluid plugin "ubvms.fluid" (twin/native/fluid.cc) against twin/fluid.py.
+"""The native fluid plugin "ubvms.fluid" (twin/physics/native/fluid.cc) against twin/physics/fluid.py.
 
 Real MuJoCo and the library the package's install built. The worlds are composed here as
-twin/world.py composes them (pool + vehicle attached under "ubvms/", armatures from the
+twin/physics/world.py composes them (pool + vehicle attached under "ubvms/", armatures from the
 scenario's added mass), once without and once with the plugin instance on the hull.
 """
 
@@ -17,12 +17,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from twin import native
-from twin.fluid import AddedMassSplit, Current, Disturbance, FluidModel
+from twin.physics import native
+from twin.physics.fluid import AddedMassSplit, Current, Disturbance, FluidModel
+from twin.physics.sim import Twin
+from twin.physics.world import INTEGRATORS, POOL_XML, VEHICLE_PREFIX, VEHICLE_XML, rigid_body_inertia
 from twin.rng import component_rng
 from twin.scenario import Scenario, load_scenario
-from twin.sim import Twin
-from twin.world import INTEGRATORS, POOL_XML, VEHICLE_PREFIX, VEHICLE_XML, rigid_body_inertia
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "scenarios" / "paper_curve_1obs.toml"
@@ -55,7 +55,7 @@ def _scenario(**overrides: object) -> Scenario:
 
 
 def _spec(sc: Scenario) -> mujoco.MjSpec:
-    """Pool + vehicle, as twin/world.py composes them (no obstacles; the pool keeps its size)."""
+    """Pool + vehicle, as twin/physics/world.py composes them (no obstacles; the pool keeps its size)."""
     spec = mujoco.MjSpec.from_file(str(POOL_XML))
     spec.option.timestep = sc.physics.timestep_s
     spec.option.integrator = INTEGRATORS[sc.physics.integrator]
@@ -138,7 +138,7 @@ def test_plugin_force_is_fluid_model_world_force(vehicle: dict) -> None:
             d.time, d.qpos[:], d.qvel[:], d.qacc[:] = t, qpos, qvel, qacc
         native.set_body_force(model, d1, inst, f_u, f_r)
         assert d1.plugin_state[adr + native.FLUID_STATE_FU] == f_u
-        # A current offset on every other sample (twin.fluid.Current.set_offset, the same step).
+        # A current offset on every other sample (twin.physics.fluid.Current.set_offset, the same step).
         ox, oy = offsets.uniform(-0.4, 0.4, 2) if k % 2 else (0.0, 0.0)
         native.set_current_offset(model, d1, inst, ox, oy)
         fluid.current.set_offset(ox, oy)
@@ -321,7 +321,10 @@ def test_surge_inertia_is_armature_plus_remainder() -> None:
 
 def test_view_check_compiles_and_steps_the_scene() -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "twin.native.view", "--check"], capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "twin.physics.native.view", "--check"],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert out.returncode == 0, out.stderr
     assert "scene.xml: compiled" in out.stdout and "1 plugin instance" in out.stdout

@@ -1,6 +1,6 @@
 """Guidance path (controllers/guidance.py) against independent facts.
 
-The figures for the reconstructed paper path come from PAPER.md section 7; the rest are closed
+The figures for the reconstructed paper path come from docs/method.md §12.28; the rest are closed
 forms (straight line, circle) or scipy evaluated independently of the class.
 """
 
@@ -17,7 +17,7 @@ from scipy.interpolate import CubicSpline
 from controllers.guidance import SplinePath, horizon_reference
 from controllers.model import ModelParams, state_derivative
 
-# PAPER.md section 7: our reconstruction of the paper's curved path.
+# docs/method.md §12.28: our reconstruction of the paper's curved path.
 PAPER_WAYPOINTS = [(0.0, 0.0), (2.0, 0.0), (4.0, 0.6), (5.6, 1.9), (6.3, 3.6), (6.0, 5.6), (5.2, 7.6)]
 
 

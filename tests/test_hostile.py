@@ -31,20 +31,20 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from twin.cli import main
-from twin.outputs import OutputDir
+from twin.io.outputs import OutputDir
 from twin.scenario import (
-    _SECTION_TYPES,
     ARM_RANGES,
     MAX_DURATION_S,
     ArmTarget,
     ObstacleConfig,
     ScenarioError,
     load_scenario,
-    range_text,
     scenario_from_text,
     settings_table,
     work_estimate,
 )
+from twin.scenario.engine import range_text
+from twin.scenario.schema import SECTIONS
 
 POOL_LINE = ROOT / "scenarios" / "pool_line.toml"
 CONTROL = re.compile(r"[\x00-\x1f\x7f\x85\u2028\u2029]")
@@ -64,7 +64,7 @@ def _fields() -> list[tuple[str, dataclasses.Field, Any]]:
             else:
                 out.append((f"{prefix}.{f.name}", f, tp))
 
-    for name, cls in _SECTION_TYPES.items():
+    for name, cls in SECTIONS.items():
         walk(name, cls)
     for f in dataclasses.fields(ObstacleConfig):
         out.append((f"obstacles.0.{f.name}", f, typing.get_type_hints(ObstacleConfig)[f.name]))
@@ -139,7 +139,7 @@ def _toml(value: Any) -> str:
 # ------------------------------------------------------------------------------ ranges, docs
 def test_every_numeric_key_has_a_documented_bounded_range() -> None:
     """Deliver 1: every numeric setting has a lower and an upper bound (the arm's joint targets
-    are bounded by ARM_RANGES in their own check), and the README's table is the code's."""
+    are bounded by ARM_RANGES in their own check), and docs/scenarios.md's table is the code's."""
     for key, f, tp in FIELDS:
         if not _numbers(tp):
             continue
@@ -153,8 +153,8 @@ def test_every_numeric_key_has_a_documented_bounded_range() -> None:
     for f in dataclasses.fields(ArmTarget):
         if f.name != "t_s":
             assert f.name in ARM_RANGES
-    readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    assert settings_table() in readme, "the README's table is stale: paste twin.scenario.settings_table()"
+    doc = (ROOT / "docs" / "scenarios.md").read_text(encoding="utf-8")
+    assert settings_table() in doc, "docs/scenarios.md's table is stale: paste twin.scenario.settings_table()"
 
 
 def test_work_of_any_accepted_run_is_bounded() -> None:
@@ -173,7 +173,7 @@ def test_work_of_any_accepted_run_is_bounded() -> None:
         '[scenario]\nname = "most"\nduration_s = 3600\n[controller]\nts_s = 0.01\n'
         + "".join(f"[[obstacles]]\nposition_m = [{i * 0.5 - 2}, 1.0]\n" for i in range(10))
     )
-    assert work_estimate(most)["timeseries_values"] == 360_001 * 135  # the README's bound
+    assert work_estimate(most)["timeseries_values"] == 360_001 * 135  # docs/scenarios.md's bound
     with pytest.raises(
         ScenarioError, match=r"sensors.camera.rate_hz = 100.0: a rendered camera takes at most 60 Hz"
     ):
@@ -278,6 +278,7 @@ def _accepted_scenarios(draw: Any) -> dict[str, Any]:
     return {k: v for k, v in overrides.items() if v is not None}
 
 
+@pytest.mark.slow
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(overrides=_accepted_scenarios())
 @example(overrides={"controller.np": 200, "vehicle.d33": 100.0})
@@ -285,7 +286,7 @@ def _accepted_scenarios(draw: Any) -> dict[str, Any]:
 def test_accepted_scenarios_run_to_completion(overrides: dict[str, Any]) -> None:
     """An accepted scenario, run for 0.6 s (ideal sensors), completes or ends as diverged; it
     never raises. A watchdog turns a hang into a failure."""
-    from twin.loop import ClosedLoop
+    from twin.run.loop import ClosedLoop
 
     base = {
         "scenario.duration_s": 0.6,
@@ -312,7 +313,7 @@ def test_accepted_scenarios_run_to_completion(overrides: dict[str, Any]) -> None
 
 def test_the_heaviest_scanning_sonar_runs_to_completion() -> None:
     """The most pings (1 ms each) with the most rays (50 x 50) at the finest step: bounded."""
-    from twin.loop import ClosedLoop
+    from twin.run.loop import ClosedLoop
 
     sc = load_scenario(
         POOL_LINE,
@@ -509,6 +510,7 @@ def test_a_run_writes_whole_outputs_and_no_temporaries(
     assert _tree(out) == ["summary.json", "timeseries.csv"]
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_leaves_nothing_not_even_the_parents_it_made(tmp_path: Path) -> None:
     out = tmp_path / "new" / "deeper" / "run"
     proc = subprocess.Popen(
@@ -566,12 +568,12 @@ def test_connect_to_a_port_that_is_not_a_viewer_is_exit_2(tmp_path: Path) -> Non
         ("seeds = 100000000000000000000", "study.seeds = 100000000000000000000: must be a seed count"),
         ("seeds = 1\nfirst_seed = -1", "study.first_seed = -1"),
         ("seeds = [1e308]", "study.seeds"),
-        ('seeds = 1\ndescription = "' + "d" * 5000 + '"', "at most 4096 characters"),
+        ('seeds = 1\ndescription = "' + "d" * 5000 + '"', "has 5000 characters; at most 4096"),
         ('seeds = 1\n[grid]\n"controller.bogus" = [1, 2]', "controller.bogus = 1: unknown key"),
         ("seeds = 1\n[grid]\n\"controller.q_c\" = [" + ", ".join(str(i) for i in range(10001)) + "]",
          "at most 10,000 cells"),
         ('seeds = 1\n[[reference]]\nscenario = "pool_line"\nsuccess_rate = 1e308',
-         "must be a number in [0, 1]"),
+         "reference.0.success_rate = 1e+308: must be <= 1 (allowed: [0, 1])"),
         ("seeds = 1\n[fixed]\n\"scenario.duration_s\" = 1e308", "scenario.duration_s = 1e+308"),
     ],
 )  # fmt: skip
@@ -673,7 +675,7 @@ def test_any_value_of_any_study_key_is_loaded_or_refused_in_one_line(
 def test_plot_refuses_before_writing(tmp_path: Path, setup: str, needle: str) -> None:
     run = tmp_path / "run"
     run.mkdir()
-    from twin.loop import timeseries_columns
+    from twin.run.loop import timeseries_columns
 
     cols = timeseries_columns(0)
     (run / "timeseries.csv").write_text(",".join(cols) + "\n" + ",".join("0" for _ in cols) + "\n")

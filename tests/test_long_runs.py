@@ -9,9 +9,12 @@ import gc
 import os
 from pathlib import Path
 
+import pytest
 from conftest import ROOT
 
 from twin.study import Job, load_study, run_job, store
+
+pytestmark = pytest.mark.slow  # full closed loops (docs/testing.md)
 
 SCENARIO = (ROOT / "scenarios" / "paper_curve_2obs.toml").as_posix()
 # 1 s simulated: 11 camera frames (one full frame, then the tracking window), 36 sonar pings, ~5
@@ -30,7 +33,7 @@ MEASURED = 20
 #   buffers; the 128 x 128 tracking window's context alone: 66 MB);
 # * a closed camera kept referenced every run: ~35 MB a run (its scratch MjData and frame,
 #   grey and noise buffers);
-# * a run's world (twin.sim.Twin with its MjModel and MjData) left to the cycle collector: 4-8 MB
+# * a run's world (twin.physics.sim.Twin with its MjModel and MjData) left to the cycle collector: 4-8 MB
 #   a run, +89 and +154 MB over the 20 runs in two runs of this test (bench/bench_memory.py: +357
 #   MB from run 20 to run 200, 5-15 worlds waiting at a time, no full collection in 200 runs);
 # i.e. any leak above 1.25 MB a run.
@@ -70,8 +73,8 @@ def _alive() -> dict[str, int]:
     GL contexts not freed, the camera's render views (each with a GL and a render context),
     cameras, worlds and closed loops."""
     from sensors.camera import OverheadCamera, _View
-    from twin.loop import ClosedLoop
-    from twin.sim import Twin
+    from twin.physics.sim import Twin
+    from twin.run.loop import ClosedLoop
 
     counts = {"open GL contexts": 0, "camera views": 0, "cameras": 0, "worlds": 0, "loops": 0}
     for o in gc.get_objects():
@@ -155,7 +158,7 @@ def test_learning_environment_episodes_leave_nothing_behind() -> None:
     with dm_control's own render context for ``render()``: with the collector off, nothing a
     past episode made stays alive (the task keeps only the current episode's). The RSS, measured
     over 40 such episodes with the collector on, rises to 545-548 MB by the 17th to 30th
-    (allocator and caches) and then stays within 545-549 MB to the 40th (README "Long runs")."""
+    (allocator and caches) and then stays within 545-549 MB to the 40th (docs/results.md "Long runs")."""
     import numpy as np
 
     import twin.env as te

@@ -1,18 +1,23 @@
-"""Issue 16: the paper's method and the robust one at a long scan period (5 s), on a test seed.
+"""The robust method (docs/method.md §13): the paper's method and the robust one at a long
+scan period (5 s), on a test seed.
 
-The claim (README "Long scan periods"): at a 5 s scan the paper's r_th = r_th + 10 delta grows to
-tens of metres when a track starts, the logistic collision cost goes flat and the vehicle runs into
-an obstacle it no longer sees; the robust method (scenarios/*_robust.toml) keeps r_th within a few
-metres and passes both obstacles with no contact. Real MuJoCo, the scanning sonar, real solves.
+The claim (docs/results.md "Long scan periods: the robust method"): at a 5 s scan the paper's
+r_th = r_th + 10 delta grows to tens of metres when a track starts, the logistic collision cost
+goes flat and the vehicle runs into an obstacle it no longer sees; the robust method
+(scenarios/*_robust.toml) keeps r_th within a few metres and passes both obstacles with no
+contact. Real MuJoCo, the scanning sonar, real solves.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from conftest import ROOT
 
-from twin.loop import ClosedLoop
+from twin.run.loop import ClosedLoop
 from twin.scenario import load_scenario
+
+pytestmark = pytest.mark.slow  # full closed loops (docs/testing.md)
 
 LONG_SCAN = {
     "sensors.camera.mode": '"ideal"',
@@ -45,11 +50,9 @@ def test_the_wall_and_reach_keys_reach_the_autopilot_and_default_to_the_paper() 
     r_th_reach_speed_mps, kf_start_velocity_std and kf_start_gap_noise to the tracks; unset,
     the NMPC knows no walls, r_th has no reachability growth and the two-scan start holds the
     acceleration over the gap (the paper scenarios')."""
-    from twin.loop import autopilot_config
-    from twin.world import FinParams
+    from twin import autopilot_config
 
-    fins = FinParams(gain_n_per_hz=0.57, lever_arm_m=0.12, time_constant_s=0.1, max_hz=20.0)
-    paper = autopilot_config(load_scenario(ROOT / "scenarios" / "paper_curve_3obs.toml"), fins)
+    paper = autopilot_config(load_scenario(ROOT / "scenarios" / "paper_curve_3obs.toml"))
     assert paper.nmpc.q_wall == 0.0 and paper.tracking.reach_speed_mps == 0.0
     assert paper.tracking.init_velocity_std == 0.2 and paper.tracking.start_gap_period_s is None
     sc = load_scenario(
@@ -60,7 +63,7 @@ def test_the_wall_and_reach_keys_reach_the_autopilot_and_default_to_the_paper() 
             "controller.r_th_reach_speed_mps": "0.2",
         },
     )
-    cfg = autopilot_config(sc, fins)
+    cfg = autopilot_config(sc)
     # [pool] size 14 x 13 m centred on (3.5, 5.1)
     assert cfg.nmpc.walls == (-3.5, 10.5, -1.4000000000000004, 11.6)
     assert (cfg.nmpc.q_wall, cfg.nmpc.wall_distance_m, cfg.nmpc.wall_k) == (300.0, 0.9, 20.0)

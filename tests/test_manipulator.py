@@ -12,11 +12,11 @@ import pytest
 from conftest import ROOT
 from test_recording import _read
 
-from twin.loop import ClosedLoop, RunResult, timeseries_columns
-from twin.recording import ARM_BODIES, Recorder, series
+from twin.io.recording import ARM_BODIES, Recorder, series
+from twin.physics.sim import Twin
+from twin.physics.world import ARM_ACTUATORS, VEHICLE_PREFIX
+from twin.run.loop import ClosedLoop, RunResult, timeseries_columns
 from twin.scenario import ARM_RANGES, ArmTarget, ScenarioError, load_scenario
-from twin.sim import Twin
-from twin.world import ARM_ACTUATORS, VEHICLE_PREFIX
 
 PAPER_1OBS = ROOT / "scenarios" / "paper_curve_1obs.toml"
 SHORT = {"sensors.camera.mode": '"ideal"', "sensors.sonar.mode": '"ideal"', "scenario.duration_s": "12"}
@@ -161,6 +161,7 @@ def _static_sag(target: dict[str, float]) -> dict[str, float]:
     }
 
 
+@pytest.mark.slow
 def test_the_servos_follow_the_schedule(runs) -> None:
     arm, _, _ = runs
     t = _col(arm, "t")
@@ -191,6 +192,7 @@ def test_the_servos_follow_the_schedule(runs) -> None:
         assert abs(back[f"arm_{j}"]) < (5e-4 if j == "gripper" else 3e-3), j
 
 
+@pytest.mark.slow
 def test_the_moving_arm_disturbs_the_hull(runs) -> None:
     """The same seed with and without the schedule: bit-identical until the first entry, then the
     arm's reaction moves the hull in yaw by more than the camera's heading noise can hide."""
@@ -212,6 +214,7 @@ def test_the_moving_arm_disturbs_the_hull(runs) -> None:
     assert _col(arm, "arm_shoulder_pitch").min() < -1.1
 
 
+@pytest.mark.slow
 def test_the_recording_plots_the_arm(runs) -> None:
     arm, _, rrd = runs
     ents = _read(rrd)
@@ -231,6 +234,7 @@ def test_the_recording_plots_the_arm(runs) -> None:
         np.testing.assert_allclose(vals[:, 1], target, atol=1e-6)  # the commanded target
 
 
+@pytest.mark.slow
 def test_the_recording_moves_the_arm_links(runs) -> None:
     """The arm bodies' logged world poses follow the schedule: the wrist leaves its stowed place
     relative to the hull while reaching and comes back after stowing; the hull's own geoms stay."""

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from conftest import ROOT, SCENARIOS
 
-from twin import Twin, load_scenario, native
+from twin import Twin, load_scenario
+from twin.physics import native
+from twin.physics.sim import mujoco_warnings
+from twin.physics.world import rigid_body_inertia
 from twin.scenario import scenario_from_dict
-from twin.sim import mujoco_warnings
-from twin.world import rigid_body_inertia
 
 RAW_SCENES = [ROOT / "models" / "ubvms" / "scene.xml", ROOT / "models" / "pool" / "pool.xml"]
 
@@ -143,3 +144,57 @@ def test_moving_the_arm_moves_the_hull(integrator: str, rel_tol: float) -> None:
     tw.set_arm_targets(shoulder_pitch=-1.5, shoulder_yaw=1.2)
     tw.advance(4.0)
     assert tw.truth()[2] < -0.01
+
+
+def test_the_models_defaults_agree_everywhere() -> None:
+    """One source per number: the planar parameters are controllers.model.ModelParams' defaults;
+    the scenario's [vehicle] defaults, the MJCF's fluid-plugin configuration (scene.xml) and the
+    compiled model agree with them, and the fins' values read from ubvms.xml without MuJoCo
+    (what autopilot_config uses) are the compiled model's."""
+    import xml.etree.ElementTree as ET
+
+    from controllers.model import ModelParams
+    from twin import autopilot_config
+    from twin.scenario import VehicleConfig
+    from twin.scenario.model_file import SCENE_XML, model_file_fins
+
+    paper = ModelParams()
+    assert (paper.m11, paper.m22, paper.m33, paper.d11, paper.d22, paper.d33) == (
+        57.5,
+        61.3,
+        1.15,
+        53.0,
+        58.0,
+        3.1,
+    )
+    vehicle = VehicleConfig()
+    for k in ("m11", "m22", "m33", "d11", "d22", "d33"):
+        assert getattr(vehicle, k) == getattr(paper, k), k
+    config = {
+        c.get("key"): c.get("value") for c in ET.parse(SCENE_XML).getroot().iter("config")
+    }  # the fluid plugin's instance in scene.xml
+    assert float(config["d11"]) == paper.d11 and float(config["d22"]) == paper.d22
+    assert float(config["d33"]) == paper.d33
+    assert float(config["a22r"]) == pytest.approx(paper.m22 - paper.m11, abs=1e-12)  # sway added mass
+    assert float(config["munk"]) == pytest.approx(paper.m22 - paper.m11, abs=1e-12)  # Munk coefficient
+    tw = Twin(scenario_from_dict({"scenario": {"name": "t"}}))
+    mass, _, _ = rigid_body_inertia(tw.model)
+    assert float(config["a_iso"]) == pytest.approx(paper.m11 - mass, abs=1e-9)  # no surge added mass
+    assert float(config["a11r"]) == 0.0
+    assert model_file_fins() == tw.world.fins  # the XML's numbers are what MuJoCo compiles
+    sc = load_scenario(ROOT / "scenarios" / "paper_curve_1obs.toml")
+    cfg = autopilot_config(sc)
+    world = Twin(sc).world.fins
+    assert (cfg.fins.gain_n_per_hz, cfg.fins.lever_arm_m, cfg.fins.max_hz) == (
+        world.gain_n_per_hz,
+        world.lever_arm_m,
+        world.max_hz,
+    )
+    assert cfg.model == paper  # the controller's model is the plant's unless a scenario says otherwise
+    changed = load_scenario(
+        ROOT / "scenarios" / "paper_curve_1obs.toml",
+        {"vehicle.fin_gain_n_per_hz": 0.6, "vehicle.fin_lever_arm_m": 0.15, "vehicle.fin_max_hz": 18.0},
+    )
+    cfg2, fins2 = autopilot_config(changed), Twin(changed).world.fins
+    assert (cfg2.fins.gain_n_per_hz, cfg2.fins.lever_arm_m, cfg2.fins.max_hz) == (0.6, 0.15, 18.0)
+    assert (fins2.gain_n_per_hz, fins2.lever_arm_m, fins2.max_hz) == (0.6, 0.15, 18.0)

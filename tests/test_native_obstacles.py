@@ -1,8 +1,8 @@
-"""The ubvms.obstacle and ubvms.monitor plugins (twin/native/obstacles.cc) against the Python
-reference they replace: twin/obstacles.py MovingObstacle and Twin.step's contact episodes and
+"""The ubvms.obstacle and ubvms.monitor plugins (twin/physics/native/obstacles.cc) against the Python
+reference they replace: twin/physics/obstacles.py MovingObstacle and Twin.step's contact episodes and
 divergence check (python mode), on the real scenario worlds, stepped by real MuJoCo.
 
-The plugin worlds are composed here as twin/world.py composes a scenario's world (the same
+The plugin worlds are composed here as twin/physics/world.py composes a scenario's world (the same
 private helpers, in the same order) with the plugins added before compiling;
 test_builder_matches_build_world checks that the result is build_world's model.
 """
@@ -18,14 +18,14 @@ import mujoco
 import numpy as np
 import pytest
 
-from twin import native
-from twin import world as W
-from twin.fluid import Current, Disturbance, FluidModel
-from twin.native import obstacles as NO
-from twin.obstacles import MovingObstacle
+from twin.physics import native
+from twin.physics import world as W
+from twin.physics.fluid import Current, Disturbance, FluidModel
+from twin.physics.native import obstacles as NO
+from twin.physics.obstacles import MovingObstacle
+from twin.physics.sim import CONTACT_GAP_S, DIVERGED_SPEED_MPS, DIVERGED_YAW_RATE_RAD_S, PhysicsDiverged, Twin
 from twin.rng import component_rng
 from twin.scenario import Scenario, load_scenario
-from twin.sim import CONTACT_GAP_S, DIVERGED_SPEED_MPS, DIVERGED_YAW_RATE_RAD_S, PhysicsDiverged, Twin
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "scenarios" / "paper_curve_2obs.toml"
@@ -63,7 +63,7 @@ def _bodies(sc: Scenario) -> list[str]:
 
 
 def _spec(sc: Scenario) -> mujoco.MjSpec:
-    """twin/world.py build_world's composition, up to compile."""
+    """twin/physics/world.py build_world's composition, up to compile."""
     spec = mujoco.MjSpec.from_file(str(W.POOL_XML))
     spec.option.timestep = sc.physics.timestep_s
     spec.option.integrator = W.INTEGRATORS[sc.physics.integrator]
@@ -259,6 +259,7 @@ def test_draws_consume_the_generator_like_moving_obstacle():
     assert g.bit_generator.state == before  # no noise: nothing drawn, as MovingObstacle
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("integrator", "seconds"), [("euler", 30.0), ("rk4", 30.0)])
 def test_run_with_contacts_matches_python(library, integrator, seconds):
     """Driven past both obstacles (activation, noise), into one and then into a wall:

@@ -81,7 +81,7 @@ def test_passes_a_static_obstacle_beside_the_path_and_returns() -> None:
 
 def test_closest_point_guidance_waits_in_front_of_the_obstacle() -> None:
     """The paper's closest-point target (lead 0) never passes: waiting is cheaper than a detour
-    (PAPER.md section 7). This is why the loop lets the reference progress."""
+    (docs/method.md §7.2). This is why the loop lets the reference progress."""
     run = closed_loop_on_model((4.0, -0.5), seconds=30.0, lead_m=0.0)
     assert run["x"][-1] < 3.5
 
@@ -111,6 +111,7 @@ def test_fin_limits_bound_the_inputs() -> None:
     assert max(abs(left), abs(right)) > 19.0  # it uses what it has
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solver", ["sqp", "sqp_codegen"])
 def test_the_fast_solvers_fly_ipopts_closed_loop(solver: str) -> None:
     """The static-obstacle evasion with each fast solver: every solve converges, the same path
@@ -134,6 +135,7 @@ def test_the_fast_solvers_fly_ipopts_closed_loop(solver: str) -> None:
 EAST_WALL = (-20.0, 5.0, -20.0, 20.0)
 
 
+@pytest.mark.slow
 def test_the_wall_cost_stops_the_vehicle_before_a_wall_across_its_path() -> None:
     """The reference runs on through the wall. The paper's NMPC (q_wall = 0) knows no walls
     and drives through x = 5 m; with q_wall = 300 per wall and stage, half of it 0.8 m from
@@ -157,6 +159,7 @@ def test_a_zero_wall_weight_is_the_papers_nmpc_to_the_last_bit() -> None:
     assert np.array_equal(far["x"], near["x"]) and np.array_equal(far["y"], near["y"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solver", ["sqp", "sqp_codegen"])
 def test_the_fast_solvers_agree_with_ipopt_on_the_wall_cost(solver: str) -> None:
     if solver == "sqp_codegen":

@@ -208,6 +208,7 @@ def test_ipopt_gives_the_original_formulations_solution(nc: int) -> None:
 
 
 # ------------------------------------------------------------------------ the fast solvers
+@pytest.mark.slow
 @pytest.mark.parametrize("solver", FAST)
 def test_fast_solvers_give_ipopts_input(solver: str) -> None:
     """On representative problems, each solved from the same start: the same input as IPOPT
@@ -262,6 +263,7 @@ def test_fast_solvers_follow_ipopt_warm_started(solver: str) -> None:
     assert saturated >= 3  # the fin limits were active
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_nc5_works_for_each_solver(solver: str) -> None:
     if solver == "sqp_codegen" and nmpc_codegen.find_compiler() is None:
@@ -274,6 +276,7 @@ def test_nc5_works_for_each_solver(solver: str) -> None:
         assert close(res.moves, ref.moves) < 1.0
 
 
+@pytest.mark.slow
 def test_nc25_works_in_process() -> None:
     """Np free moves: the dense 50 x 50 Hessian's convexification needs many QR sweeps (it
     failed at sqpmethod's default of 50 at once, every solve)."""
@@ -375,6 +378,7 @@ def test_a_read_only_cache_with_the_library_is_used_as_is(
         os.chmod(lib.parent, 0o755)
 
 
+@pytest.mark.slow
 @needs_cc
 def test_a_library_that_does_not_load_is_built_again(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, quick_builds: None
@@ -435,6 +439,7 @@ def _build_and_solve(cache: str, barrier, results) -> None:
     results.put((res.success, res.u.tolist(), len(cg.BUILDS), str(mpc.library)))
 
 
+@pytest.mark.slow
 @needs_cc
 def test_two_processes_building_one_key_both_succeed(tmp_path: Path) -> None:
     """Two fresh processes (spawn) ask for the same, not yet compiled structure at once: the

@@ -1,4 +1,4 @@
-"""Obstacle motion (PAPER.md sections 5, 7), activation, and contacts counted from MuJoCo."""
+"""Obstacle motion (docs/method.md §5, §12.11-§12.12), activation, and contacts counted from MuJoCo."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from twin import Twin
-from twin.obstacles import MovingObstacle
+from twin.physics.obstacles import MovingObstacle
 from twin.scenario import ObstacleConfig, scenario_from_dict
 
 

@@ -1,4 +1,4 @@
-"""The paper's claims on the twin, as measured trends over seeds (PAPER.md section 7, Table 2).
+"""The paper's claims on the twin, as measured trends over seeds (docs/method.md §10.2, Table 2).
 
 Each run is a full closed loop on the twin (MuJoCo physics, the ESOs, the KFs, the IPOPT NMPC);
 the runs are spread over the machine's cores. The claims are the paper's simulation results,
@@ -18,8 +18,10 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from twin.loop import ClosedLoop
+from twin.run.loop import ClosedLoop
 from twin.scenario import load_scenario
+
+pytestmark = pytest.mark.slow  # full closed loops (docs/testing.md)
 
 SEEDS = (0, 1, 2, 3, 4)
 CROWDED = ("paper_curve_2obs", "paper_curve_3obs")
@@ -66,7 +68,7 @@ def runs() -> dict:
 
 
 def test_eso_removes_the_path_error(runs: dict) -> None:
-    """Fig. 5: without the ESO a persistent path error remains, on every seed the README quotes
+    """Fig. 5: without the ESO a persistent path error remains, on every seed docs/results.md quotes
     (seeds 0-4: measured 0.036-0.063 m with, 0.216-0.305 m without)."""
     ratios = {}
     for seed in SEEDS:

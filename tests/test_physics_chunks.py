@@ -1,7 +1,8 @@
 """Physics in chunks: with the native plugins (``physics.fluid = "plugin"``, the default) the loop
 advances MuJoCo to the next event in one ``mj_step(nstep=n)`` call, and the run is the Python
-reference's (``physics.fluid = "python"``: twin/fluid.py's force and twin/obstacles.py's motion
-written after every single step), to 1e-9 m with the same (Euler) integrator."""
+reference's (``physics.fluid = "python"``: twin/physics/fluid.py's force and
+twin/physics/obstacles.py's motion written after every single step), to 1e-9 m with the same
+(Euler) integrator."""
 
 from __future__ import annotations
 
@@ -11,9 +12,11 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from twin.loop import ClosedLoop
+from twin.physics.sim import Twin
+from twin.run.loop import ClosedLoop
 from twin.scenario import Scenario, load_scenario
-from twin.sim import Twin
+
+pytestmark = pytest.mark.slow  # full closed loops (docs/testing.md)
 
 # A hard case for the fluid force and the obstacles: moving water (steady and oscillating
 # current), the paper's disturbance with its random part, an initial velocity, and obstacles that

@@ -1,4 +1,4 @@
-"""``twin.plot``: the paper's figures from one real closed-loop run's output directory."""
+"""``twin.io.plot``: the paper's figures from one real closed-loop run's output directory."""
 
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from twin.loop import ClosedLoop
-from twin.outputs import summary_text, timeseries_text
-from twin.plot import build_figures, cmd_plot, load_run, plot_run
+from twin.io.outputs import summary_text, timeseries_text
+from twin.io.plot import build_figures, cmd_plot, load_run, plot_run
+from twin.run.loop import ClosedLoop
 from twin.scenario import ScenarioError, load_scenario
 
 ALL = [
@@ -43,7 +43,7 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _table(path: Path) -> dict[str, np.ndarray]:
-    """The CSV read independently of twin.plot (numpy's structured reader)."""
+    """The CSV read independently of twin.io.plot (numpy's structured reader)."""
     a = np.genfromtxt(path, delimiter=",", names=True, deletechars="")
     return {name: np.asarray(a[name], dtype=float) for name in a.dtype.names}
 
@@ -57,6 +57,7 @@ def _rewrite(src: Path, dst: Path, keep: Callable[[str], bool]) -> None:
         csv.writer(f).writerows([[row[j] for j in idx] for row in rows])
 
 
+@pytest.mark.slow
 def test_every_figure_is_a_real_png(run_dir: Path) -> None:
     paths = plot_run(run_dir)
     assert [p.name for p in paths] == ALL
@@ -73,6 +74,7 @@ def test_every_figure_is_a_real_png(run_dir: Path) -> None:
         assert len(np.unique(packed)) > 50, p.name  # lines, text, antialiasing: not a flat image
 
 
+@pytest.mark.slow
 def test_path_figure_holds_the_track_and_marks_the_closest_approach(run_dir: Path) -> None:
     run = load_run(run_dir)
     fig = dict(build_figures(run))["path.png"]
@@ -104,6 +106,7 @@ def test_path_figure_holds_the_track_and_marks_the_closest_approach(run_dir: Pat
     assert "obstacle 0 at closest approach, safety r 0.50 m (from clearance)" in legend
 
 
+@pytest.mark.slow
 def test_radii_from_summary_json_when_it_has_them(run_dir: Path, tmp_path: Path) -> None:
     (tmp_path / "timeseries.csv").write_text((run_dir / "timeseries.csv").read_text())
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -116,6 +119,7 @@ def test_radii_from_summary_json_when_it_has_them(run_dir: Path, tmp_path: Path)
     assert "obstacle 0 at closest approach, safety r 0.45 m (summary.json)" in legend
 
 
+@pytest.mark.slow
 def test_figures_have_titles_labels_with_units_and_legends(run_dir: Path) -> None:
     for name, fig in build_figures(load_run(run_dir)):
         titles = fig.get_suptitle() + " ".join(ax.get_title() for ax in fig.axes)
@@ -132,6 +136,7 @@ def test_figures_have_titles_labels_with_units_and_legends(run_dir: Path) -> Non
     ]
 
 
+@pytest.mark.slow
 def test_without_obstacles_the_obstacle_figures_are_skipped(
     run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -194,6 +199,7 @@ BAD: dict[str, tuple[Callable[[Path, Path], None], str]] = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", BAD)
 def test_bad_input_is_one_line_and_writes_nothing(case: str, run_dir: Path, tmp_path: Path) -> None:
     make, expected = BAD[case]

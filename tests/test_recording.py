@@ -1,4 +1,4 @@
-"""Rerun recordings (twin/recording.py), read back with Rerun's own reader (rerun.chunk.RrdReader).
+"""Rerun recordings (twin/io/recording.py), read back with Rerun's own reader (rerun.chunk.RrdReader).
 
 The recording must hold every entity the issue lists with the expected number of rows, and the
 vehicle positions it logged must equal the run's time series file.
@@ -22,7 +22,7 @@ import pytest
 from conftest import ROOT, run_twin
 from rerun.chunk import RrdReader
 
-from twin.recording import ARM_BODIES, chunk_count, plots, rerun_cli, series
+from twin.io.recording import ARM_BODIES, chunk_count, plots, rerun_cli, series
 
 SIXTY_S = ("--set", "scenario.duration_s=60", "--set", "path.goal_tolerance_m=1e-9")
 RERUN_CLI = rerun_cli()
@@ -62,6 +62,7 @@ def sixty_second_run(tmp_path_factory) -> tuple[Path, dict, dict[str, np.ndarray
     return rrd, _read(rrd), _timeseries(out / "timeseries.csv")
 
 
+@pytest.mark.slow
 def test_every_entity_is_there_with_its_rows(sixty_second_run) -> None:
     rrd, ents, ts = sixty_second_run
     n = len(ts["t"])
@@ -117,6 +118,7 @@ def _scalars(ents: dict, entity: str) -> np.ndarray:
     return vals[np.argsort(e["cols"]["sim_time"])]
 
 
+@pytest.mark.slow
 def test_logged_vehicle_positions_equal_the_timeseries(sixty_second_run) -> None:
     _, ents, ts = sixty_second_run
     v = ents["world/vehicle"]
@@ -142,6 +144,7 @@ def test_logged_vehicle_positions_equal_the_timeseries(sixty_second_run) -> None
     assert np.all(_scalars(ents, "plots/nmpc/ts") == 200.0)  # Ts in ms
 
 
+@pytest.mark.slow
 def test_each_plot_pairs_truth_and_estimate_in_one_hue(sixty_second_run) -> None:
     """Within a plot every channel has its own hue; a channel's estimate is its hue, lighter."""
     _, ents, _ = sixty_second_run
@@ -208,6 +211,7 @@ def read_blueprint(path: Path) -> dict:
     return {"root": root, "views": views, "panels": panel}
 
 
+@pytest.mark.slow
 def test_the_blueprint_shows_scene_camera_and_every_plot_at_once(sixty_second_run) -> None:
     """Read back from the file: no plot hides behind a tab, each plot holds its channels, spans
     the whole run on its time axis and leaves room above its data for the legend."""
@@ -245,6 +249,7 @@ def test_the_blueprint_shows_scene_camera_and_every_plot_at_once(sixty_second_ru
     assert bp["panels"]["blueprint_panel"]["PanelBlueprint:state"] == [2]  # collapsed (1 hidden, 3 expanded)
 
 
+@pytest.mark.slow
 def test_the_recording_says_what_made_it(sixty_second_run) -> None:
     """Named after the scenario and seed; the scenario file, the overrides and summary.json in it."""
     rrd, ents, _ = sixty_second_run
@@ -271,6 +276,7 @@ def test_the_recording_says_what_made_it(sixty_second_run) -> None:
     assert props["__properties/summary"]["success"] == [on_disk["success"]]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(RERUN_CLI is None, reason="the rerun CLI comes with rerun-sdk")
 def test_rerun_verifies_the_file_and_its_chunks_are_near_optimal(sixty_second_run, tmp_path: Path) -> None:
     """``rerun rrd verify`` passes; Rerun's own optimizer cannot merge the chunks much further."""
@@ -286,6 +292,7 @@ def test_rerun_verifies_the_file_and_its_chunks_are_near_optimal(sixty_second_ru
     assert ours <= 1.5 * best, (ours, best)
 
 
+@pytest.mark.slow
 def test_no_record_writes_no_recording(tmp_path: Path) -> None:
     out = tmp_path / "run"
     res = run_twin("run", "scenarios/pool_line.toml", "--out", str(out), "--no-record")
@@ -300,6 +307,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(RERUN_CLI is None, reason="the rerun CLI comes with rerun-sdk")
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # a server stopped mid-stream writes none
 def test_connect_streams_to_a_live_viewer(tmp_path: Path) -> None:
@@ -345,7 +353,7 @@ def test_geoms_become_rerun_primitives_at_their_poses() -> None:
     a mesh's vertices land where MuJoCo places them; materials give the colours."""
     import mujoco
 
-    from twin.recording import geom_archetype
+    from twin.io.recording import geom_archetype
 
     xml = """<mujoco><asset>
       <mesh name="tet" vertex="0 0 0  1 0 0  0 1 0  0 0 1"/>
@@ -375,3 +383,29 @@ def test_geoms_become_rerun_primitives_at_their_poses() -> None:
     verts = np.round(verts, 5) + 0.0  # -0.0 and 1e-8 noise would break the sort
     got = verts[np.lexsort(verts.T[::-1])]
     np.testing.assert_allclose(got, want[np.lexsort(want.T[::-1])], atol=1e-5)
+
+
+@pytest.mark.slow
+def test_the_travelled_track_is_there_at_every_time_cursor(sixty_second_run) -> None:
+    """world/track holds the vehicle's true track up to each logged time (every simulated second
+    and once more at the end), its points the run's own positions a few centimetres apart: at the
+    end-of-run cursor the whole path the vehicle took, its avoidance included, is in view."""
+    _, ents, ts = sixty_second_run
+    e = ents["world/track"]
+    assert not e["static"] and e["rows"] == 61 + 1, e["rows"]  # t = 0, 1, ..., 60 s and the end
+    times = np.array(e["cols"]["sim_time"])
+    strips = e["cols"]["LineStrips3D:strips"]
+    pos = np.column_stack((ts["x"], ts["y"]))
+    for t_log, strip in zip(times, strips, strict=True):
+        xy = np.array(strip[0], dtype=float)[:, :2]
+        upto = pos[ts["t"] <= t_log + 1e-6]
+        # it ends where the vehicle was then, and every point is one of the run's positions
+        np.testing.assert_allclose(xy[-1], upto[-1], atol=2e-5)
+        gaps = np.min(np.hypot(*(xy[:, None, :] - upto[None, :, :]).transpose(2, 0, 1)), axis=1)
+        assert gaps.max() < 2e-5, gaps.max()
+        steps = np.hypot(*np.diff(xy[:-1], axis=0).T)
+        assert steps.size == 0 or steps.min() >= 0.02 - 1e-6
+    final = np.array(strips[int(np.argmax(times))][0], dtype=float)[:, :2]
+    np.testing.assert_allclose(final[0], pos[0], atol=2e-5)
+    travelled = float(np.sum(np.hypot(*np.diff(final, axis=0).T)))
+    assert travelled == pytest.approx(float(np.sum(np.hypot(*np.diff(pos, axis=0).T))), rel=0.02)

@@ -1,4 +1,4 @@
-"""The scenario loader (twin/scenario.py): shipped files, bad input, overrides, and a property test.
+"""The scenario loader (twin/scenario/): shipped files, bad input, overrides, and a property test.
 
 Every bad input must raise ScenarioError with a one-line message that names the file, the
 offending dotted key, the offending value and what is allowed.
@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from conftest import run_twin
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
@@ -443,15 +444,28 @@ def test_file_is_not_utf8(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("key", "value", "rigid"), [("m11", 50, "57.5"), ("m22", 50, "57.5"), ("m33", 0.001, "1.00466")]
 )
-def test_inertia_below_rigid_body_is_rejected_at_load(key: str, value: float, rigid: str) -> None:
+def test_inertia_below_rigid_body_is_rejected_when_the_world_is_built(
+    key: str, value: float, rigid: str, tmp_path: Path
+) -> None:
+    """Loading needs no MuJoCo, so the inertias' rigid-body bounds (from the compiled model) are
+    checked when the world is built, with the one-line message, and by twin run before any
+    output is written (exit 2)."""
+    from twin.physics.world import build_world
+
+    sc = load_scenario(PAPER_1OBS, {f"vehicle.{key}": value})  # loads: no compiled model yet
     with pytest.raises(ScenarioError) as info:
-        load_scenario(PAPER_1OBS, {f"vehicle.{key}": value})  # before any world is built
+        build_world(sc)
     assert_one_line_message(info.value, PAPER_1OBS, f"vehicle.{key}", f"{value:g}", "rigid-body value")
     assert rigid in str(info.value)
+    if key == "m11":  # the command as a user runs it (one of the three is enough)
+        out = tmp_path / "out"
+        res = run_twin("run", str(PAPER_1OBS), "--set", f"vehicle.{key}={value}", "--out", str(out))
+        assert res.returncode == 2 and res.stderr.strip() == f"twin: {info.value}", res.stderr
+        assert not out.exists()
 
 
 def test_paper_inertias_build() -> None:
-    from twin.world import build_world
+    from twin.physics.world import build_world
 
     world = build_world(load_scenario(PAPER_1OBS))
     assert len(world.obstacle_body_ids) == 1

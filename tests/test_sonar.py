@@ -14,8 +14,8 @@ from conftest import ROOT
 
 import sensors.sonar as sonar_mod
 from sensors.sonar import Ping, ScanningSonar, SonarDetector, SonarParams
+from twin.physics.sim import Twin
 from twin.scenario import scenario_from_dict
-from twin.sim import Twin
 
 RAW = tomllib.loads((ROOT / "scenarios" / "paper_curve_1obs.toml").read_text(encoding="utf-8"))
 # The sonar site in the hull frame (models/ubvms/ubvms.xml); the hull origin swims at half depth.

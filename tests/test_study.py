@@ -1,4 +1,4 @@
-"""Studies (twin/study.py): a tiny real study run locally and on a local Ray, killed and
+"""Studies (twin/study/): a tiny real study run locally and on a local Ray, killed and
 resumed, a failing run, the report recomputed from results.csv, bad study files."""
 
 from __future__ import annotations
@@ -65,6 +65,7 @@ def tiny_local(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return base / "out"
 
 
+@pytest.mark.slow
 def test_a_study_writes_one_row_per_run_with_every_summary_field(tiny_local: Path) -> None:
     rows = read_results(tiny_local / "results.csv")
     assert len(rows) == 8 and len({r["run_id"] for r in rows}) == 8
@@ -91,6 +92,7 @@ def test_a_study_writes_one_row_per_run_with_every_summary_field(tiny_local: Pat
     )
 
 
+@pytest.mark.slow
 def test_the_report_is_recomputed_from_results_csv(tiny_local: Path) -> None:
     """Each cell's figures in cells.csv and report.md, recomputed here from results.csv with
     independent code (scipy's Wilson interval, numpy's statistics)."""
@@ -131,6 +133,7 @@ def test_the_report_is_recomputed_from_results_csv(tiny_local: Path) -> None:
         assert f"figures/{png}" in report
 
 
+@pytest.mark.slow
 def test_a_local_ray_gives_the_same_results(tiny_local: Path, tmp_path: Path) -> None:
     """The same study through `--ray` (a local Ray started by the study, two CPUs) gives the
     same results.csv as the local pool, row order and wall-clock columns aside."""
@@ -144,12 +147,13 @@ def test_a_local_ray_gives_the_same_results(tiny_local: Path, tmp_path: Path) ->
     assert ray_rows == local_rows
 
 
+@pytest.mark.slow
 def test_ray_in_process_with_an_existing_local_instance(
     tiny_local: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """ray.init(num_cpus=2) first, then the study joins that instance (the test's own Ray)."""
     ray = pytest.importorskip("ray")
-    monkeypatch.setenv("RAY_worker_niceness", "0")  # as a study's own local Ray (twin/study.py)
+    monkeypatch.setenv("RAY_worker_niceness", "0")  # as a study's own local Ray (twin/study/)
     ctx = ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         # --ray HOST:PORT is checked with a real GCS call first: the real GCS passes it.
@@ -180,6 +184,7 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+@pytest.mark.slow
 def test_a_killed_study_resumes_with_nothing_lost_and_nothing_twice(tiny_local: Path, tmp_path: Path) -> None:
     """SIGKILL the `twin study` process once some runs are stored; its workers exit on their own;
     the same command then runs only what is missing, and results.csv equals the uninterrupted
@@ -221,6 +226,7 @@ def test_a_killed_study_resumes_with_nothing_lost_and_nothing_twice(tiny_local: 
     assert res.returncode == 0 and "8 already done, 0 run now" in res.stdout
 
 
+@pytest.mark.slow
 def test_a_run_that_raises_is_a_failed_row_not_the_end_of_the_study(tmp_path: Path) -> None:
     """One base scenario becomes unreadable after the study was checked (a file changed under a
     running study): its runs are failed rows with a one-line error; the other scenario's runs
@@ -269,14 +275,14 @@ def test_the_shipped_studies_load_with_their_sizes() -> None:
     assert dict(sp.fixed)["sensors.camera.mode"] == "ideal"
     sr = sizes["sensor_realism"]
     assert len(sr.runs()) == 3 * 2 * 2 * 2 * len(sr.seeds) and len(sr.seeds) >= 20
-    # Issue 16: both methods side by side up to 8 s at 50 seeds a point; the full factorial of
+    # The robust method: both methods side by side up to 8 s at 50 seeds a point; the full factorial of
     # the robust method's four changes.
     rs = sizes["robust_sweep"]
     assert len(rs.scenario_names) == 6 and len(rs.seeds) >= 50
     assert max(dict(rs.grid)["sensors.sonar.scan_period_s"]) >= 8.0
     ra = sizes["robust_ablation"]
     assert len(ra.cells()) == 2 * 2**4 and dict(ra.fixed)["sensors.sonar.mode"] == "scanning"
-    # Held-out seeds, except the solver check: issue 12 defines "the same closed loop as IPOPT"
+    # Held-out seeds, except the solver check: the solver check defines "the same closed loop as IPOPT"
     # on the tests' seeds 0-4, and it tunes nothing.
     assert all(min(s.seeds) >= 1000 for name, s in sizes.items() if name != "solver_equivalence")
     assert tuple(sizes["solver_equivalence"].seeds) == (0, 1, 2, 3, 4)
@@ -330,6 +336,7 @@ def test_bad_study_files_exit_2_with_one_line_and_write_nothing(
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_bad_arguments_and_a_foreign_directory(tmp_path: Path, tiny_local: Path) -> None:
     study = _write(tmp_path / "tiny.toml", TINY)
     for args, needle in (
@@ -373,6 +380,7 @@ def test_ray_missing_says_how_to_install_it(tmp_path: Path) -> None:
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_progress_bar_on_a_terminal_only(tmp_path: Path, tiny_local: Path) -> None:
     """tqdm's bar over runs on a terminal (here a pseudo-terminal); nothing of it when piped."""
     import pty
@@ -406,7 +414,7 @@ def test_progress_bar_on_a_terminal_only(tmp_path: Path, tiny_local: Path) -> No
 
 
 def test_wilson_interval_edges() -> None:
-    from twin.study_report import wilson
+    from twin.study.report import wilson
 
     assert all(math.isnan(v) for v in wilson(0, 0))  # no runs, no interval
     for k, n in ((0, 10), (10, 10), (3, 7), (49, 50)):
@@ -422,6 +430,7 @@ def test_study_errors_name_the_study_file(tmp_path: Path) -> None:
         )
 
 
+@pytest.mark.slow
 def test_twin_plot_on_a_study_run_and_on_bad_input(tiny_local: Path, tmp_path: Path) -> None:
     """`twin plot DIR` as a user runs it, on one of a study's run directories (a study writes
     what `twin run` writes), and exit 2 with one line on a directory without a run."""
@@ -442,6 +451,7 @@ def test_twin_plot_on_a_study_run_and_on_bad_input(tiny_local: Path, tmp_path: P
     assert not (tmp_path / "nothing").exists()
 
 
+@pytest.mark.slow
 def test_record_keeps_one_recording_per_run(tmp_path: Path) -> None:
     """--record (here run_study(record=True)): each run's recording.rrd, readable by Rerun's own
     reader, with as many vehicle poses as the run's time series has rows."""
@@ -596,12 +606,13 @@ def test_bad_cases_fail_with_one_line(tmp_path: Path, text: str, needle: str) ->
         assert "controller.bogus = 1" in msg
 
 
+@pytest.mark.slow
 def test_a_study_with_cases_runs_each_case_as_its_own_scenario(tmp_path: Path) -> None:
     """Two cases, one seed, 2 s and 1 s runs: results.csv and cells.csv have the case column,
     the cases really ran different scenarios, and the report and its figures group by case."""
     import dataclasses
 
-    from twin.study_report import write_report
+    from twin.study.report import write_report
 
     text = f"""
 [study]
@@ -670,3 +681,22 @@ travelled_m = 0.5
     (out / "figures" / "success.png").unlink()
     write_report(dataclasses.replace(study, x_key=None), out, rows)
     assert (out / "figures" / "success.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("with_cases", [False, True])
+def test_the_reference_section_is_headed_by_its_label(tmp_path: Path, with_cases: bool) -> None:
+    """[report] reference_label heads the report's comparison, with or without [[case]] tables
+    (it was once overwritten by the cases' loop variable: "## Against None")."""
+    from twin.study import write_report
+
+    text = (
+        f'[study]\nname = "x"\nscenarios = ["{SCENARIO}"]\nseeds = 1\n'
+        + ('[[case]]\nlabel = "base"\n' if with_cases else "")
+        + '[report]\nreference_label = "the paper\'s Table 2"\n'
+        '[[reference]]\nscenario = "paper_curve_1obs"\nsuccess_rate = 1.0\n'
+    )
+    study = load_study(_write(tmp_path / "s.toml", text))
+    assert study.reference_label == "the paper's Table 2"
+    write_report(study, tmp_path, [])
+    report = (tmp_path / "report.md").read_text()
+    assert "## Against the paper's Table 2\n" in report and "Against None" not in report, report

@@ -1,4 +1,4 @@
-"""Obstacle tracking (PAPER.md section 5, eq. 12-17; section 7 notes), with the real filterpy.
+"""Obstacle tracking (docs/method.md §5-§6, §12.13-§12.16), with the real filterpy.
 
 Truth is simulated here by hand (exact kinematics, seeded numpy Generators), independently of the twin
 and of the filter's own model.
