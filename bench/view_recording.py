@@ -46,7 +46,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import os
 import signal
 import socket
@@ -103,14 +102,15 @@ PROBE_JS = """() => {
     };
 }"""
 
-# Set the time cursor: the viewer-control request as canonical protobuf JSON (rerun 0.47's own
-# rerun.Viewer.set_time sends the same); returns the response, or why it could not.
-SET_TIME_JS = """(request) => {
+# Set the time cursor: an encoded ViewerControlRequest (rerun 0.47's viewer_control.proto, the
+# request rerun.Viewer.set_time sends), handed to the web viewer's own control entry point;
+# returns why it could not, or "".
+SET_TIME_JS = """async (request) => {
     const h = window._handle;
     if (!h || typeof h.viewer_control !== "function") return "error: this viewer has no viewer_control";
     try {
-        const response = h.viewer_control(request);
-        return typeof response === "string" ? response : JSON.stringify(response);
+        await h.viewer_control(new Uint8Array(request));  // a Promise in the web viewer
+        return "";
     } catch (e) {
         return "error: " + e;
     }
@@ -402,19 +402,39 @@ class Timings:
     loaded: float | None = None
 
 
+def _pb_varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, value = value & 0x7F, value >> 7
+        out.append(byte | (0x80 if value else 0))
+        if not value:
+            return bytes(out)
+
+
+def _pb_field(number: int, payload: bytes | int) -> bytes:
+    """One protobuf field: a length-delimited one (bytes) or a varint (int, >= 0)."""
+    if isinstance(payload, int):
+        return _pb_varint(number << 3) + _pb_varint(payload)
+    return _pb_varint(number << 3 | 2) + _pb_varint(len(payload)) + payload
+
+
+def set_time_request(timeline: str, nanos: int) -> bytes:
+    """``ViewerControlRequest{set_time_cursor: SetTimeCursorRequest{timeline: {name},
+    time: {time}, play_state: PAUSED}}`` encoded (fields 6; 2, 3, 5; Timeline.name 1,
+    TimelineTime.time 1; PLAY_STATE_PAUSED = 1)."""
+    inner = _pb_field(2, _pb_field(1, timeline.encode()))
+    inner += _pb_field(3, _pb_field(1, nanos))
+    inner += _pb_field(5, 1)
+    return _pb_field(6, inner)
+
+
 def set_time(page: Any, timeline: str, seconds: float) -> str:
-    """Pause the viewer's time cursor at ``seconds`` on ``timeline``; the viewer's response."""
-    request = {
-        "set_time_cursor": {
-            "timeline": {"name": timeline},
-            "time": {"time": round(seconds * 1e9)},  # a duration timeline counts nanoseconds
-            "play_state": "PLAY_STATE_PAUSED",
-        }
-    }
-    response = str(page.evaluate(SET_TIME_JS, json.dumps(request)))
-    if response.startswith("error"):
-        raise RuntimeError(f"setting the time cursor to {seconds:g} s on {timeline}: {response}")
-    return response
+    """Pause the viewer's time cursor at ``seconds`` on ``timeline`` (a duration timeline counts
+    nanoseconds); returns what the viewer's state then says the cursor is."""
+    problem = str(page.evaluate(SET_TIME_JS, list(set_time_request(timeline, round(seconds * 1e9)))))
+    if problem:
+        raise RuntimeError(f"setting the time cursor to {seconds:g} s on {timeline}: {problem}")
+    return "set"
 
 
 def watch(
