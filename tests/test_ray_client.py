@@ -21,11 +21,12 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from conftest import ROOT
+from test_connect import _serve, _silent  # the same listeners --connect is checked against
 
 from twin.scenario import ScenarioError
 from twin.study import TIMING_COLUMNS, check_ray_address, read_results
@@ -242,40 +243,6 @@ def test_a_session_ray_refuses_is_one_line_and_nothing_is_written(
 
 
 # ------------------------------------------------------------------ not a Ray Client server
-
-
-def _serve(handle: Callable[[socket.socket], None]) -> Iterator[int]:
-    """A TCP listener on 127.0.0.1 whose every connection goes to handle; yields its port."""
-    server = socket.create_server(("127.0.0.1", 0))
-    server.settimeout(0.1)
-    stop = threading.Event()
-    held: list[socket.socket] = []
-
-    def accept() -> None:
-        while not stop.is_set():
-            try:
-                conn, _ = server.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            held.append(conn)
-            threading.Thread(target=handle, args=(conn,), daemon=True).start()
-
-    thread = threading.Thread(target=accept, daemon=True)
-    thread.start()
-    try:
-        yield server.getsockname()[1]
-    finally:
-        stop.set()
-        thread.join(timeout=5)
-        server.close()
-        for conn in held:
-            conn.close()
-
-
-def _silent(conn: socket.socket) -> None:
-    """Accepts and never writes (the connection stays open until the test ends)."""
 
 
 def _grpc_unimplemented(conn: socket.socket) -> None:

@@ -210,14 +210,16 @@ class ClosedLoop:
         while True:
             t, truth = tw.time, tw.truth()
             for clock in events:
-                if clock.due(k, t) and clock.fire(k, t, truth) is not None:  # a control tick
-                    cmd = yield control.tick  # the caller decides
-                    if cmd is None:  # the caller ends the run here (twin.env: an episode cut short)
-                        status = "stopped"
-                        break
-                    if control.answer(cmd):
-                        reached = True
-                        break
+                tick = clock.fire(k, t, truth) if clock.due(k, t) else None
+                if tick is None:  # not due, or an event with nothing to ask
+                    continue
+                cmd = yield tick  # a control tick: the caller decides
+                if cmd is None:  # the caller ends the run here (twin.env: an episode cut short)
+                    status = "stopped"
+                    break
+                if control.answer(cmd):
+                    reached = True
+                    break
             if status == "stopped" or reached or k >= n_total:
                 break
             k_next = min(n_total, *(c.next_step(k) for c in events))

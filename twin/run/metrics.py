@@ -4,11 +4,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from twin.scenario import ARM_RANGES
+
+if TYPE_CHECKING:
+    from controllers.autopilot import Command, Health
+    from controllers.guidance import SplinePath
+    from twin.physics.sim import PhysicsDiverged, Twin
 
 
 @dataclass
@@ -100,7 +105,7 @@ class RunLog:
         arm_joints: the manipulator's joints, the last columns.
     """
 
-    def __init__(self, tw: Any, path: Any, gate_m: float, arm_joints: tuple[str, ...]) -> None:
+    def __init__(self, tw: Twin, path: SplinePath, gate_m: float, arm_joints: tuple[str, ...]) -> None:
         self.tw, self.path, self.gate_m = tw, path, gate_m
         self.n_obstacles = len(tw.scenario.obstacles)
         self.columns = timeseries_columns(self.n_obstacles, arm_joints)
@@ -121,9 +126,10 @@ class RunLog:
                 best, best_d = oid, d
         return tracks[best] if best is not None else None
 
-    def cycle(self, tick: Any, cmd: Any, clearance: np.ndarray) -> list[float]:
-        """One control cycle: the truth at the tick, the command answering it (and the estimates
-        behind it), the last sampled clearance to each obstacle (m); returns the row."""
+    def cycle(self, tick: Any, cmd: Command, clearance: np.ndarray) -> list[float]:
+        """One control cycle: the truth at the tick (a twin.run.clocks.Tick, which imports this
+        module), the command answering it (and the estimates behind it), the last sampled
+        clearance to each obstacle (m); returns the row."""
         plan, truth, t = cmd.plan, tick.truth, tick.t
         self.waiting += not np.all(np.isfinite(cmd.pose_measured))
         solved = plan.solved is not None
@@ -155,14 +161,14 @@ class RunLog:
         *,
         status: str,
         reached: bool,
-        divergence: Any,
+        divergence: PhysicsDiverged | None,
         sim_s: float,
         wall_s: float,
         monitor: SafetyMonitor,
         seed: int,
         sensors: dict,
         injected: dict,
-        health: Any,
+        health: Health | None,
     ) -> dict:
         """summary.json (docs/cli.md): ``status`` "completed", "diverged" or "stopped";
         ``divergence`` the PhysicsDiverged that ended the run, or None; ``health`` what the
