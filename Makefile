@@ -25,16 +25,19 @@ $(VENV)/.installed-test: $(BIN)/python pyproject.toml $(NATIVE_SOURCES)
 demo: $(VENV)/.installed
 	$(BIN)/twin run scenarios/paper_curve_1obs.toml --out runs/paper_curve_1obs
 
+# Every test: the quick ones on both cores (pytest-xdist), then the slow ones (full closed loops,
+# studies, Ray, memory over many runs) one at a time, as they measure or spread work themselves.
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m "not slow" -n 2
+	$(BIN)/python -m pytest -q -m slow
 
-# The quick loop: every test not marked slow (the full closed loops), in a few minutes.
+# The quick loop: every test not marked slow, on both cores: under 3 minutes here.
 test-fast: $(VENV)/.installed-test
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow" -n 2
 
 lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .
