@@ -9,7 +9,6 @@ process of its session (``ray stop`` would stop every Ray on the machine).
 
 from __future__ import annotations
 
-import http.server
 import os
 import re
 import secrets
@@ -19,14 +18,13 @@ import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from conftest import ROOT
-from test_connect import _serve, _silent  # the same listeners --connect is checked against
+from test_connect import _serve, _silent, web_server_port  # noqa: F401 (a fixture: the listeners --connect meets)
 
 from twin.scenario import ScenarioError
 from twin.study import TIMING_COLUMNS, check_ray_address, read_results
@@ -264,25 +262,6 @@ def _grpc_unimplemented(conn: socket.socket) -> None:
             conn.sendall(h2c.data_to_send())
     except Exception:  # the client hung up, or the test ended
         pass
-
-
-@pytest.fixture
-def web_server_port() -> Iterator[int]:
-    """Python's own web server (http.server): it answers an HTTP/2 preface with an error page."""
-
-    class Quiet(http.server.SimpleHTTPRequestHandler):
-        def log_message(self, format: str, *args: object) -> None:
-            pass
-
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Quiet)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield server.server_address[1]
-    finally:
-        server.shutdown()
-        server.server_close()
-        thread.join(timeout=5)
 
 
 @pytest.fixture
