@@ -24,7 +24,12 @@ from pathlib import Path
 
 import pytest
 from conftest import ROOT
-from test_connect import _serve, _silent, web_server_port  # noqa: F401 (a fixture: the listeners --connect meets)
+from test_connect import (  # the listeners and the Rerun server --connect is checked against
+    _serve,
+    _silent,
+    rerun_server,  # noqa: F401 (a fixture)
+    web_server_port,  # noqa: F401 (a fixture)
+)
 
 from twin.scenario import ScenarioError
 from twin.study import TIMING_COLUMNS, check_ray_address, read_results
@@ -311,32 +316,10 @@ def test_anything_but_a_ray_client_server_is_bad_input(listener: int, expected: 
 # ------------------------------------------------------------------ --connect: rerun 0.47's /relay URL
 
 
-def test_a_relay_url_passes_check_viewer_against_a_headless_rerun(tmp_path: Path) -> None:
+def test_a_relay_url_passes_check_viewer_against_a_headless_rerun(rerun_server: int) -> None:  # noqa: F811
     """A plain ``rerun`` 0.47 prints rerun+http://127.0.0.1:9876/relay: a headless ``rerun --save``
     server passes check_viewer at that path (and /relay/), as at /proxy (tests/test_connect.py)."""
-    from twin.io.recording import check_viewer, rerun_cli
+    from twin.io.recording import check_viewer
 
-    cli = rerun_cli()
-    if cli is None:
-        pytest.skip("the rerun CLI comes with rerun-sdk")
-    port = _free_ports(1)[0]
-    server = subprocess.Popen(
-        [cli, "--save", str(tmp_path / "live.rrd"), "--port", str(port)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,  # the rerun script starts the real viewer as its child: stop both
-    )
-    try:
-        deadline = time.monotonic() + 30
-        while True:  # until it accepts connections
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=1).close()
-                break
-            except OSError:
-                assert server.poll() is None and time.monotonic() < deadline, "rerun did not start"
-                time.sleep(0.1)
-        check_viewer(f"rerun+http://127.0.0.1:{port}/relay", timeout_s=1.0)
-        check_viewer(f"rerun+http://localhost:{port}/relay/", timeout_s=1.0)
-    finally:
-        os.killpg(server.pid, signal.SIGTERM)
-        server.wait(timeout=10)
+    check_viewer(f"rerun+http://127.0.0.1:{rerun_server}/relay", timeout_s=1.0)
+    check_viewer(f"rerun+http://localhost:{rerun_server}/relay/", timeout_s=1.0)

@@ -94,15 +94,19 @@ def step_of(t_due: float, k: int, dt: float) -> int:
 
 
 class Periodic:
-    """A clock every ``period`` physics steps, from step ``first`` on (0 or the first period)."""
+    """A clock every ``period`` physics steps, from step ``first`` on (0 or the first period),
+    calling ``action(t, truth)`` (a subclass may override ``fire`` instead)."""
 
-    def __init__(self, period: int, action: Callable[[float, np.ndarray], None], first: int = 0) -> None:
+    def __init__(
+        self, period: int, action: Callable[[float, np.ndarray], None] | None = None, first: int = 0
+    ) -> None:
         self.period, self.action, self.first = period, action, first
 
     def due(self, k: int, t: float) -> bool:
         return k % self.period == 0 and k >= self.first
 
     def fire(self, k: int, t: float, truth: np.ndarray) -> None:
+        assert self.action is not None, "a Periodic without an action overrides fire"
         self.action(t, truth)
 
     def next_step(self, k: int) -> int:
@@ -187,16 +191,12 @@ class Metrics(Periodic):
     def __init__(self, tw: Twin, monitor: SafetyMonitor, period: int) -> None:
         # fire() is overridden: a bound method as the action would tie the clock to itself
         # (a reference cycle that keeps the run's world alive until a full collection).
-        super().__init__(period, _nothing, first=1)
+        super().__init__(period, first=1)
         self.tw, self.monitor = tw, monitor
         self.last_clearance = np.full(len(monitor.safety_radii_m), np.nan)
 
     def fire(self, k: int, t: float, truth: np.ndarray) -> None:
         self.last_clearance = self.monitor.sample(truth[0], truth[1], self.tw.obstacle_states()[:, :2])
-
-
-def _nothing(t: float, truth: np.ndarray) -> None:
-    """A clock's action that does nothing (its subclass fires itself)."""
 
 
 def sonar_clock(
