@@ -105,7 +105,7 @@ class Periodic:
     def due(self, k: int, t: float) -> bool:
         return k % self.period == 0 and k >= self.first
 
-    def fire(self, k: int, t: float, truth: np.ndarray) -> None:
+    def fire(self, k: int, t: float, truth: np.ndarray) -> Tick | None:
         assert self.action is not None, "a Periodic without an action overrides fire"
         self.action(t, truth)
 
@@ -244,10 +244,10 @@ def pose_clocks(dt: float, period: int, pose: PoseSensing, controller: Controlle
     return capture, delivery
 
 
-class Control:
-    """The control period Ts: the truth's path progress and goal test, the :class:`Tick` the
-    caller decides on, and the command it answers with (:meth:`answer`), which ``take`` applies
-    and logs, returning whether the run ends there (at the goal)."""
+class Control(Periodic):
+    """The control period Ts (from t = 0): the truth's path progress and goal test, the
+    :class:`Tick` the caller decides on, and the command it answers with (:meth:`answer`),
+    which ``take`` applies and logs, returning whether the run ends there (at the goal)."""
 
     def __init__(
         self,
@@ -257,18 +257,10 @@ class Control:
         goal_tolerance_m: float,
         take: Callable[[Tick, Command], bool],
     ) -> None:
-        self.period, self.n_total, self.path, self.tolerance, self.take = (
-            period,
-            n_total,
-            path,
-            goal_tolerance_m,
-            take,
-        )
+        super().__init__(period)
+        self.n_total, self.path, self.tolerance, self.take = n_total, path, goal_tolerance_m, take
         self.s = 0.0  # the truth's path progress (m), the hint of the next closest-point search
         self.tick: Tick | None = None  # the last tick, until it is answered
-
-    def due(self, k: int, t: float) -> bool:
-        return k % self.period == 0
 
     def fire(self, k: int, t: float, truth: np.ndarray) -> Tick:
         self.s, e = self.path.closest(truth[0], truth[1], s_hint=self.s)
@@ -280,9 +272,6 @@ class Control:
         """The caller's command for the last tick: True when the run ends with it (the goal)."""
         assert self.tick is not None
         return self.take(self.tick, cmd)
-
-    def next_step(self, k: int) -> int:
-        return (k // self.period + 1) * self.period
 
 
 def progress_clock(dt: float, duration_s: float, progress: Callable[[float, float], None]) -> Clock:
