@@ -270,6 +270,7 @@ class Planner:
         self._plan_age = 0  # cycles since it was made
         self._failures = 0  # failed or late solves in a row
         self._stopped = ""  # why the fins are stopped now ("" = they are not)
+        self.solver_wall_s = 0.0  # wall time in the NMPC's solve() calls this run (s, measured)
 
     def _solve(
         self,
@@ -288,6 +289,7 @@ class Planner:
         cfg = self.config
         res = self.nmpc.solve(x0, d_hat, tau, xref, now, pred, r_th, cfg.use_prior)
         h = self.health
+        self.solver_wall_s += res.solve_time_s
         overrun = res.solve_time_s > self.ts_s
         h.wall_overruns += overrun
         reported = res.computer_time_s
@@ -403,6 +405,11 @@ class Autopilot:
     def nmpc(self) -> NmpcSolver:
         """The planner's NMPC."""
         return self.planner.nmpc
+
+    @property
+    def solver_wall_s(self) -> float:
+        """Wall time in the NMPC's solve() calls since the planner's last reset (s, measured)."""
+        return self.planner.solver_wall_s
 
     @property
     def fin_hz(self) -> tuple[float, float]:

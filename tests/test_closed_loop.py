@@ -16,9 +16,10 @@ SUMMARY_KEYS = {
     "success", "reached_goal", "status", "diverged_at_s", "divergence", "collisions", "contacts",
     "clearance_m", "travelled_m", "path_length_m", "cross_track_m", "nmpc_ms", "nmpc_failures",
     "nmpc_overruns", "sim_s",
-    "wall_s", "realtime_factor", "seed", "scenario", "sensors", "faults",
+    "wall_s", "realtime_factor", "timing", "seed", "scenario", "sensors", "faults",
 }  # fmt: skip
-WALL_KEYS = {"wall_s", "realtime_factor", "nmpc_ms", "nmpc_overruns"}
+WALL_KEYS = {"wall_s", "realtime_factor", "timing", "nmpc_ms", "nmpc_overruns"}
+TIMING_KEYS = {"physics_s", "solver_s", "camera_s", "sonar_s", "other_s"}
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +48,18 @@ def test_paper_curve_1obs_succeeds(one_obstacle_run: dict) -> None:
     assert son["scans"] == int(s["sim_s"] / son["scan_period_s"] + 1e-9)
     assert son["pings"] == pytest.approx(100 * s["sim_s"] / son["scan_period_s"], abs=1)
     assert son["detections"] >= 5 and son["false_tracks"] == 0
+
+
+def test_timing_splits_the_wall_time_among_the_parts_that_ran() -> None:
+    """summary.json's timing: the parts add up to wall_s, and each part that ran took time: a
+    short run with the rendered camera and the scanning sonar solves, renders and pings."""
+    sc = load_scenario(ROOT / "scenarios" / "paper_curve_1obs.toml", {"scenario.duration_s": "3"})
+    s = ClosedLoop(sc, seed=0).run().summary
+    t = s["timing"]
+    assert set(t) == TIMING_KEYS
+    assert sum(t.values()) == pytest.approx(s["wall_s"], rel=1e-9)
+    assert all(t[k] > 0.0 for k in ("physics_s", "solver_s", "camera_s", "sonar_s"))
+    assert t["physics_s"] + t["solver_s"] + t["camera_s"] + t["sonar_s"] < s["wall_s"]
 
 
 def test_a_camera_that_never_sees_the_marker_is_reported_not_fatal() -> None:
@@ -196,3 +209,4 @@ def test_any_object_with_the_four_methods_can_be_the_controller() -> None:
     assert np.all(res.rows[:, cols.index("fin_left_hz")] == 12.0)
     assert np.all(np.isnan(res.rows[:, cols.index("obs0_x_est")]))  # it reported no tracks
     assert s["travelled_m"] > 0.5  # 12 and 11 Hz drive it forward, as twin drive does
+    assert s["timing"]["solver_s"] == 0.0  # no NMPC of the twin's ran: its time is the user's

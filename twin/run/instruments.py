@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import heapq
 import math
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -63,6 +64,7 @@ class PoseSensing:
         self.last_pose = np.full(3, np.nan)  # the last measured pose (for the time series)
         self._truth_at: dict[float, np.ndarray] = {}
         self._errors: list[np.ndarray] = []
+        self.wall_s = 0.0  # wall time in the camera's frames (s): render, image, detection, pose
 
     def capture(self, t: float, truth: np.ndarray) -> None:
         """A frame is due at t (s): taken, unless a fault loses it (it is then not rendered)."""
@@ -71,7 +73,12 @@ class PoseSensing:
         if isinstance(self.camera, OverheadCamera):
             self.camera.occlusion_fraction = self.faults.occlusion(t)
         self._truth_at[t] = truth[:3].copy()
-        self.camera.capture(t)
+        t0 = time.perf_counter()
+        if isinstance(self.camera, IdealPoseCamera):
+            self.camera.capture(t, truth)  # the truth of this instant, already read
+        else:
+            self.camera.capture(t)
+        self.wall_s += time.perf_counter() - t0
 
     @property
     def next_delivery_s(self) -> float:
@@ -169,6 +176,7 @@ class ObstacleSensing:
             self.scan_period_s = params.scan_period_s
             self.scan_steps = 0
         self.pings = 0
+        self.wall_s = 0.0  # wall time in the sonar (s): pings or ideal scans, and the scans' detector
 
     @property
     def ideal(self) -> bool:
@@ -182,8 +190,10 @@ class ObstacleSensing:
         """An ideal scan now, at t (s): every obstacle in range, true position plus noise; None
         when a fault keeps the scan from arriving (lost, or the head stuck)."""
         assert isinstance(self.sonar, IdealSonar)
+        t0 = time.perf_counter()
         truth = self.tw.truth()
         found = self.sonar.scan((truth[0], truth[1]), self.tw.obstacle_states()[:, :2])
+        self.wall_s += time.perf_counter() - t0
         points = [(float(x), float(y)) for x, y in found.values()]
         if self.faults.any:
             kept = self.faults.ideal_scan(t, truth, self.sonar_offset_m, points)
@@ -202,6 +212,16 @@ class ObstacleSensing:
         Returns:
             (ping, believed pose) for every ping placed, and each finished scan's detections.
         """
+        assert isinstance(self.sonar, ScanningSonar)
+        t0 = time.perf_counter()
+        try:
+            return self._pings_due(t, believed_pose)
+        finally:
+            self.wall_s += time.perf_counter() - t0
+
+    def _pings_due(
+        self, t: float, believed_pose: BelievedPose
+    ) -> tuple[list[tuple[Ping, tuple[float, float, float]]], list[list[Detection]]]:
         assert isinstance(self.sonar, ScanningSonar)
         placed, scans = [], []
         faults = self.faults if self.faults.any else None

@@ -205,6 +205,7 @@ class ClosedLoop:
                 tw.model, np.array([self.path.point(q)[:2] for q in s_dense]), tw.world.vehicle_depth_m
             )
         wall0 = time.perf_counter()
+        self.physics_s = 0.0  # wall time in MuJoCo's steps (s)
         status, reached, diverged = "completed", False, None
         k = 0
         while True:
@@ -223,11 +224,14 @@ class ClosedLoop:
             if status == "stopped" or reached or k >= n_total:
                 break
             k_next = min(n_total, *(c.next_step(k) for c in events))
+            p0 = time.perf_counter()
             try:
                 tw.advance_steps(k_next - k)  # one MuJoCo call in plugin mode
             except PhysicsDiverged as exc:  # the run ends here, with what it has so far
                 status, diverged = "diverged", exc
                 break
+            finally:
+                self.physics_s += time.perf_counter() - p0
             k = k_next
         return self._result(log, status, reached, diverged, time.perf_counter() - wall0)
 
@@ -255,7 +259,22 @@ class ClosedLoop:
             monitor=self.monitor,
             seed=self.seed,
             sensors={"camera": self.pose.figures(), "sonar": self.obstacles.figures()},
+            timing=self._timing(wall),
             injected={k: v for k, v in injected.items() if v},
             health=getattr(self.controller, "health", None),  # what the autopilot did about faults
         )
         return RunResult(summary, log.columns, np.array(log.rows, dtype=float))
+
+    def _timing(self, wall: float) -> dict[str, float]:
+        """Where the run's wall time went (s, this machine's figures): MuJoCo's steps, the NMPC's
+        solves, the camera's frames, the sonar, and the rest (the vehicle's software around the
+        solver, the metrics, the loop, a recording)."""
+        parts = {
+            "physics_s": self.physics_s,
+            # The autopilot's measured solves (an injected slow solve's reported time aside);
+            # another controller's solver, if it has one, is in other_s.
+            "solver_s": float(getattr(self.controller, "solver_wall_s", 0.0)),
+            "camera_s": self.pose.wall_s,
+            "sonar_s": self.obstacles.wall_s,
+        }
+        return {**parts, "other_s": wall - sum(parts.values())}

@@ -74,6 +74,11 @@ TIMING_COLUMNS = (
     "nmpc_ms.p95",
     "nmpc_ms.max",
     "nmpc_overruns",
+    "timing.physics_s",
+    "timing.solver_s",
+    "timing.camera_s",
+    "timing.sonar_s",
+    "timing.other_s",
 )
 STUDY_FORMAT = 1
 MAX_SEEDS = 100_000  # seeds in one study
