@@ -15,6 +15,7 @@ Units: metres for positions and arc lengths, radians for angles.
 from __future__ import annotations
 
 import math
+from bisect import bisect_left, bisect_right
 from collections.abc import Sequence
 
 import numpy as np
@@ -112,6 +113,7 @@ class SplinePath:
         # Unwrapped tangent angle along the path: the branch of 2 pi that makes psi continuous.
         self._psi_dense = np.unwrap(np.arctan2(d_dense[:, 1], d_dense[:, 0]))
         self.length = float(s_dense[-1])
+        self._pieces = _Pieces(self._spline, self._d_spline, s_dense, t_dense, self._psi_dense)
 
         # End point and end tangent define the straight extension.
         self._end = wp[-1].copy()
@@ -132,36 +134,46 @@ class SplinePath:
         self._xy = np.column_stack((x_pts, y_pts))  # resampled points (m)
         self._seg = np.diff(self._xy, axis=0)  # segment vectors (m)
         self._seg_len2 = np.einsum("ij,ij->i", self._seg, self._seg)  # squared segment lengths (m^2)
+        # The same as Python lists, for the closest-point walk (no NumPy scalars per segment).
+        self._lists = (
+            self._s.tolist(),
+            self._xy[:, 0].tolist(),
+            self._xy[:, 1].tolist(),
+            [tuple(v) for v in self._seg.tolist()],
+            self._seg_len2.tolist(),
+        )
 
     def _eval(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vectorised (x, y, psi) at arc lengths s (m), s clipped to [0, length + extension].
 
         psi (rad) is continuous along the path (unwrapped), not wrapped to [-pi, pi).
         """
-        s = np.clip(np.asarray(s, dtype=float), 0.0, self._s_max)
+        # np.minimum / np.maximum: np.clip's bits at a fraction of its call cost.
+        s = np.minimum(np.maximum(np.asarray(s, dtype=float), 0.0), self._s_max)
+        if s.size and s[-1] <= self.length and s[0] <= self.length and np.all(s <= self.length):
+            return self._eval_on_path(s)  # the common case: no extension, no masks
         on_path = s <= self.length
         x = np.empty_like(s)
         y = np.empty_like(s)
         psi = np.empty_like(s)
-
-        sp = s[on_path]
-        # Invert s(t) on the dense table, then evaluate the spline itself (not the polyline) so
-        # the reference passes exactly through the waypoints.
-        t = np.interp(sp, self._s_dense, self._t_dense)
-        xy = self._spline(t)
-        d = self._d_spline(t)
-        x[on_path] = xy[..., 0]
-        y[on_path] = xy[..., 1]
-        # Exact tangent from the derivative, put on the 2 pi branch of the unwrapped table so psi
-        # stays continuous however coarsely it is sampled.
-        psi_table = np.interp(sp, self._s_dense, self._psi_dense)
-        psi[on_path] = psi_table + _wrap(np.arctan2(d[..., 1], d[..., 0]) - psi_table)
-
+        x[on_path], y[on_path], psi[on_path] = self._eval_on_path(s[on_path])
         beyond = s[~on_path] - self.length
         x[~on_path] = self._end[0] + beyond * self._end_dir[0]
         y[~on_path] = self._end[1] + beyond * self._end_dir[1]
         psi[~on_path] = self._end_psi
         return x, y, psi
+
+    def _eval_on_path(self, sp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``_eval`` for arc lengths (m) on the path proper (0 <= s <= length)."""
+        # Invert s(t) on the dense table, then evaluate the spline itself (not the polyline) so
+        # the reference passes exactly through the waypoints.
+        t = np.interp(sp, self._s_dense, self._t_dense)
+        xy, d = self._pieces.values(t)
+        # Exact tangent from the derivative, put on the 2 pi branch of the unwrapped table so psi
+        # stays continuous however coarsely it is sampled.
+        psi_table = np.interp(sp, self._s_dense, self._psi_dense)
+        psi = psi_table + _wrap(np.arctan2(d[:, 1], d[:, 0]) - psi_table)
+        return xy[:, 0], xy[:, 1], psi
 
     def point(self, s: float) -> tuple[float, float, float]:
         """Path point at arc length s (m), clipped to [0, length + extension].
@@ -169,8 +181,27 @@ class SplinePath:
         Returns:
             (x, y, psi_ref): position (m) and tangent angle (rad, wrapped to [-pi, pi)).
         """
-        x, y, psi = self._eval(np.array([s]))
-        return float(x[0]), float(y[0]), float(_wrap(psi[0]))
+        x, y, psi = self._eval1(s)
+        return x, y, float(_wrap(psi))
+
+    def _eval1(self, s: float) -> tuple[float, float, float]:
+        """``_eval`` at one arc length (m), in Python floats: the same operations in the same
+        order, so the same bits, without NumPy's per-call cost (the control cycle asks for a
+        few single points)."""
+        s = min(max(float(s), 0.0), self._s_max)
+        if s > self.length:
+            beyond = s - self.length
+            return (
+                float(self._end[0] + beyond * self._end_dir[0]),
+                float(self._end[1] + beyond * self._end_dir[1]),
+                self._end_psi,
+            )
+        pc = self._pieces
+        t = pc.interp_t(s)
+        x, y, dx, dy = pc.value1(t)
+        psi_table = pc.interp_psi(s)
+        a = math.atan2(dy, dx) - psi_table
+        return x, y, psi_table + ((a + math.pi) % (2.0 * math.pi) - math.pi)
 
     def closest(
         self, x: float, y: float, s_hint: float | None = None, window_m: float = 2.0
@@ -198,9 +229,24 @@ class SplinePath:
             hi = min(max(s_hint + window_m, 0.0), self._s_max)
 
         # Segments overlapping [lo, hi]; segment i runs from self._s[i] to self._s[i + 1].
-        i0 = min(max(int(np.searchsorted(self._s, lo, side="right")) - 1, 0), len(self._s) - 2)
-        i1 = min(int(np.searchsorted(self._s, hi, side="left")), len(self._s) - 1)
+        sl = self._lists[0]  # bisect on the list: np.searchsorted's index, without its call cost
+        i0 = min(max(bisect_right(sl, lo) - 1, 0), len(sl) - 2)
+        i1 = min(bisect_left(sl, hi), len(sl) - 1)
         i1 = max(i1, i0 + 1)
+        if s_hint is None:
+            s, fx, fy = self._closest_in(x, y, lo, hi, i0, i1)
+        else:
+            s, fx, fy = self._closest_from(x, y, lo, hi, i0, i1, s_hint)
+        # Sign (and lateral part) from the path tangent at s: cross(tangent, p - foot).
+        psi = self._eval1(s)[2]
+        rx, ry = float(x) - fx, float(y) - fy
+        e = float(math.cos(psi) * ry - math.sin(psi) * rx)
+        return s, e
+
+    def _closest_in(
+        self, x: float, y: float, lo: float, hi: float, i0: int, i1: int
+    ) -> tuple[float, float, float]:
+        """The closest point (s m, foot x, y m) over all segments i0 <= i < i1 (vectorised)."""
         a = self._xy[i0:i1]
         seg = self._seg[i0:i1]
         s_a = self._s[i0:i1]
@@ -215,13 +261,48 @@ class SplinePath:
         foot = a + tau[:, None] * seg
         dist2 = np.einsum("ij,ij->i", p - foot, p - foot)
         k = int(np.argmin(dist2))
+        return float(s_a[k] + tau[k] * s_len[k]), float(foot[k, 0]), float(foot[k, 1])
 
-        s = float(s_a[k] + tau[k] * s_len[k])
-        # Sign (and lateral part) from the path tangent at s: cross(tangent, p - foot).
-        _, _, psi = self._eval(np.array([s]))
-        rel = p - foot[k]
-        e = float(math.cos(psi[0]) * rel[1] - math.sin(psi[0]) * rel[0])
-        return s, e
+    def _closest_from(
+        self, x: float, y: float, lo: float, hi: float, i0: int, i1: int, s_hint: float
+    ) -> tuple[float, float, float]:
+        """The closest point (s m, foot x, y m) found by walking from the hint's segment to the
+        nearest local minimum of the distance within segments i0 <= i < i1: O(1) a control
+        cycle, since the vehicle moves a segment or two between cycles. Where the distance has
+        one minimum in the window (the vehicle nearer the path than its radius of curvature) it
+        is the window's closest point, to the bit, first segment on a tie (as ``_closest_in``'s
+        argmin: tests/test_guidance.py)."""
+        sl, xl, yl, sgl, l2l = self._lists
+        x, y = float(x), float(y)
+
+        def dist2(i: int) -> tuple[float, float, float, float]:
+            s_a, s_len = sl[i], sl[i + 1] - sl[i]
+            ax, ay = xl[i], yl[i]
+            sx, sy = sgl[i]
+            tau = ((x - ax) * sx + (y - ay) * sy) / l2l[i]
+            if lo <= s_a and s_a + s_len <= hi:  # inside the window: the limits are 0 and 1
+                tau = min(max(tau, 0.0), 1.0)
+            else:
+                t_lo = min(max((lo - s_a) / s_len, 0.0), 1.0)
+                t_hi = min(max((hi - s_a) / s_len, 0.0), 1.0)
+                tau = min(max(tau, t_lo), t_hi)
+            fx, fy = ax + tau * sx, ay + tau * sy
+            return (x - fx) * (x - fx) + (y - fy) * (y - fy), s_a + tau * s_len, fx, fy
+
+        k = min(max(bisect_right(sl, s_hint) - 1, i0), i1 - 1)
+        best = dist2(k)
+        moved = False
+        while k > i0:  # downhill to the left; on a tie too, to the first of equal segments
+            left = dist2(k - 1)
+            if left[0] > best[0]:
+                break
+            k, best, moved = k - 1, left, True
+        while not moved and k < i1 - 1:  # else downhill to the right, strictly
+            right = dist2(k + 1)
+            if not right[0] < best[0]:
+                break
+            k, best = k + 1, right
+        return best[1], best[2], best[3]
 
     def reference(self, s0: float, n: int, ds: float, psi_near: float = 0.0) -> np.ndarray:
         """Horizon reference ahead of arc length s0 (m).
@@ -257,6 +338,97 @@ class SplinePath:
             return bool(near)
         px, py, _ = self.point(s)
         return bool(math.hypot(x - px, y - py) <= tolerance_m)
+
+
+class _Pieces:
+    """The path's cubic pieces evaluated without SciPy's per-call cost, to the same bits.
+
+    SciPy's ``PPoly`` (what ``CubicSpline`` is) evaluates a piece at s = t - t_i as
+    ``0 + c3 + c2 s + c1 s^2 + c0 s^3`` (powers built by repeated products, summed left to
+    right), on the piece with t_i <= t < t_(i+1) (the last one closed); ``np.interp`` finds the
+    table entry j with s_j <= s < s_(j+1) and gives y_j + slope (s - s_j), or y_j itself at an
+    entry. This does the same arithmetic in the same order, vectorised (``values``) or in
+    Python floats for one point (``value1``, ``interp_t``, ``interp_psi``), so the reference
+    and the closest point are bit for bit those of the SciPy calls (tests/test_guidance.py).
+    """
+
+    def __init__(
+        self,
+        spline: CubicSpline,
+        d_spline: CubicSpline,
+        s_dense: np.ndarray,
+        t_dense: np.ndarray,
+        psi_dense: np.ndarray,
+    ) -> None:
+        self.knots = np.asarray(spline.x, dtype=float)
+        self.c = np.asarray(spline.c, dtype=float)  # (4, pieces, 2), highest power first
+        self.dc = np.asarray(d_spline.c, dtype=float)  # (3, pieces, 2)
+        if self.c.shape[0] != 4 or self.dc.shape[0] != 3 or not np.array_equal(d_spline.x, spline.x):
+            raise ValueError("expected a cubic spline and its derivative on the same knots")
+        self.c0 = 0.0 + self.c[3]  # SciPy's sum starts from 0.0 (it also turns -0.0 into 0.0)
+        self.dc0 = 0.0 + self.dc[2]
+        self.last = self.c.shape[1] - 1
+        # Python lists for the one-point path: bisect on a list, no NumPy scalars.
+        self._knots = self.knots.tolist()
+        self._coef = [
+            (
+                *self.c[:, i, 0].tolist(),
+                *self.c[:, i, 1].tolist(),
+                *self.dc[:, i, 0].tolist(),
+                *self.dc[:, i, 1].tolist(),
+            )
+            for i in range(self.c.shape[1])
+        ]
+        self._s = s_dense.tolist()
+        self._t = t_dense.tolist()
+        self._psi = psi_dense.tolist()
+
+    def values(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x, y) and (x', y') at parameters t, each (len(t), 2)."""
+        # t >= knots[0] = 0 always (the dense table starts there); the last piece is closed.
+        i = np.minimum(np.searchsorted(self.knots, t, side="right") - 1, self.last)
+        s = (t - self.knots[i])[:, None]
+        s2 = s * s
+        s3 = s2 * s
+        c = self.c[:, i, :]
+        dc = self.dc[:, i, :]
+        xy = self.c0[i] + c[2] * s + c[1] * s2 + c[0] * s3
+        d = self.dc0[i] + dc[1] * s + dc[0] * s2
+        return xy, d
+
+    def value1(self, t: float) -> tuple[float, float, float, float]:
+        """x, y, x', y' at one parameter t."""
+        i = min(max(bisect_right(self._knots, t) - 1, 0), self.last)
+        s = t - self._knots[i]
+        s2 = s * s
+        s3 = s2 * s
+        a0, a1, a2, a3, b0, b1, b2, b3, da0, da1, da2, db0, db1, db2 = self._coef[i]
+        x = 0.0 + a3 + a2 * s + a1 * s2 + a0 * s3
+        y = 0.0 + b3 + b2 * s + b1 * s2 + b0 * s3
+        dx = 0.0 + da2 + da1 * s + da0 * s2
+        dy = 0.0 + db2 + db1 * s + db0 * s2
+        return x, y, dx, dy
+
+    @staticmethod
+    def _interp(x: float, xp: list[float], fp: list[float]) -> float:
+        """``np.interp(x, xp, fp)`` for one x (xp increasing), the same operations."""
+        j = bisect_right(xp, x) - 1
+        if j < 0:
+            return fp[0]
+        if j >= len(xp) - 1:
+            return fp[-1]
+        if xp[j] == x:
+            return fp[j]
+        slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+        return slope * (x - xp[j]) + fp[j]
+
+    def interp_t(self, s: float) -> float:
+        """The spline parameter t at arc length s (the dense table)."""
+        return self._interp(s, self._s, self._t)
+
+    def interp_psi(self, s: float) -> float:
+        """The unwrapped tangent angle of the dense table at arc length s (rad)."""
+        return self._interp(s, self._s, self._psi)
 
 
 def progress_target(s_closest: float, s_target: float, step_m: float, lead_m: float) -> float:

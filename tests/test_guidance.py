@@ -322,3 +322,60 @@ def test_horizon_reference_is_a_state_the_vehicle_can_hold(radius: float, sway_f
     naive = xref[0].copy()
     naive[2], naive[4] = xref[0, 2] + math.atan2(v, u), 0.0
     assert drift(naive) > 5 * drift(xref[0]) + 5e-3
+
+
+def _scipy_eval(path: SplinePath, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x, y, psi) on the path proper as SciPy's own spline calls give them: the reference for
+    the path's fast evaluation (np.interp to invert the arc length, CubicSpline and its
+    derivative called directly)."""
+    t = np.interp(s, path._s_dense, path._t_dense)
+    xy = path._spline(t)
+    d = path._d_spline(t)
+    table = np.interp(s, path._s_dense, path._psi_dense)
+    psi = table + ((np.arctan2(d[:, 1], d[:, 0]) - table + np.pi) % (2.0 * np.pi) - np.pi)
+    return xy[:, 0], xy[:, 1], psi
+
+
+@pytest.mark.parametrize("name", ["paper_path", "circle", "line"])
+def test_fast_evaluation_is_scipys_bit_for_bit(name: str, request: pytest.FixtureRequest) -> None:
+    """The path's own piece evaluation (vectorised and one point at a time) gives exactly the
+    bits of SciPy's CubicSpline calls: at random arc lengths, at the knots, the dense table's
+    entries and both ends."""
+    path: SplinePath = request.getfixturevalue(name)
+    rng = np.random.default_rng(7)
+    s = np.concatenate(
+        (
+            rng.uniform(0.0, path.length, 3000),
+            path._s_dense[rng.integers(0, len(path._s_dense), 300)],
+            np.interp(path._spline.x, path._t_dense, path._s_dense),
+            [0.0, path.length],
+        )
+    )
+    s = s[s <= path.length]
+    want = _scipy_eval(path, s)
+    got = path._eval(s)
+    for a, b in zip(got, want, strict=True):
+        assert np.array_equal(a, b)
+    for i in range(0, len(s), 7):
+        x, y, psi = path._eval1(float(s[i]))
+        assert (x, y, psi) == (want[0][i], want[1][i], want[2][i])
+
+
+@pytest.mark.parametrize("name", ["paper_path", "circle", "line"])
+def test_closest_walk_is_the_window_search(name: str, request: pytest.FixtureRequest) -> None:
+    """The closest-point walk from the hint gives the bits of the search over every segment in
+    the window, for points up to 1 m off the path (closer than its radius of curvature) with the
+    hint up to 0.1 m from the true closest point (a control cycle's progress)."""
+    path: SplinePath = request.getfixturevalue(name)
+    rng = np.random.default_rng(11)
+    for _ in range(2000):
+        s_true = rng.uniform(0.0, path.length + 1.0)
+        px, py, psi = path.point(s_true)
+        off = rng.uniform(-1.0, 1.0)
+        x, y = px - off * math.sin(psi), py + off * math.cos(psi)
+        hint = max(0.0, s_true + rng.uniform(-0.1, 0.1))
+        lo, hi = max(hint - 2.0, 0.0), min(hint + 2.0, path._s_max)
+        sl = path._lists[0]
+        i0 = min(max(int(np.searchsorted(path._s, lo, side="right")) - 1, 0), len(sl) - 2)
+        i1 = max(min(int(np.searchsorted(path._s, hi, side="left")), len(sl) - 1), i0 + 1)
+        assert path._closest_from(x, y, lo, hi, i0, i1, hint) == path._closest_in(x, y, lo, hi, i0, i1)
