@@ -16,6 +16,7 @@ first two measured positions rather than an arbitrary zero that would be extrapo
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -68,13 +69,17 @@ class TrackingConfig:
     maneuver_nis: float | None = None
 
 
+@functools.lru_cache(maxsize=64)
 def _transition(dt: float) -> np.ndarray:
-    """Constant-velocity transition over dt (s) for the state [x, y, vx, vy]."""
+    """Constant-velocity transition over dt (s) for the state [x, y, vx, vy] (read-only: a
+    control cycle predicts over the same Ts every time, so the matrix is built once)."""
     f = np.eye(4)
     f[0, 2] = f[1, 3] = dt
+    f.flags.writeable = False
     return f
 
 
+@functools.lru_cache(maxsize=64)
 def _process_noise(dt: float, accel_std: float) -> np.ndarray:
     """Discrete white-noise acceleration Q over dt (s): an acceleration of std accel_std (m/s^2),
     constant over the step and independent per axis (equal to filterpy's
@@ -86,7 +91,17 @@ def _process_noise(dt: float, accel_std: float) -> np.ndarray:
     """
     q = accel_std**2 * np.array([[dt**4 / 4.0, dt**3 / 2.0], [dt**3 / 2.0, dt**2]])
     # kron keeps the [x, y, vx, vy] ordering: each 2x2 block of q couples one position with its velocity.
-    return np.kron(q, np.eye(2))
+    out = np.kron(q, np.eye(2))
+    out.flags.writeable = False  # cached (read-only): built once per step length
+    return out
+
+
+def largest_eigenvalue_2x2(p: np.ndarray) -> float:
+    """The largest eigenvalue of the symmetric 2 x 2 block p[:2, :2] (its lower triangle, as
+    LAPACK's eigvalsh reads it), in closed form: (a + c) / 2 + hypot((a - c) / 2, b). It agrees
+    with ``np.linalg.eigvalsh`` to a few ulp (tests/test_tracking.py) at a tenth of its cost."""
+    a, b, c = float(p[0, 0]), float(p[1, 0]), float(p[1, 1])
+    return 0.5 * (a + c) + math.hypot(0.5 * (a - c), b)
 
 
 class ObstacleTrack:
@@ -232,7 +247,7 @@ class ObstacleTrack:
         update it is the posterior, i.e. the prior at the scan time for a vanishing prediction step,
         so the radius drops as soon as a scan arrives instead of one control cycle later.
         """
-        return float(np.linalg.eigvalsh(self.kf.P[:2, :2])[-1])
+        return largest_eigenvalue_2x2(self.kf.P)
 
     @property
     def r_th(self) -> float:

@@ -15,6 +15,8 @@ import numpy as np
 
 from sensors.measurements import PoseMeasurement
 
+NOISE_BLOCK = 256  # frames of pose noise drawn at once
+
 
 class IdealPoseCamera:
     """Overhead camera: pose = truth + N(0, std^2) per axis, one measurement per frame.
@@ -33,6 +35,11 @@ class IdealPoseCamera:
     ) -> None:
         self.noise_std = np.asarray(noise_std, dtype=float)
         self._rng = rng
+        # Standard normals drawn a block at a time: the generator's stream is the same numbers
+        # in the same order as three per frame (tests/test_sensors.py), at a fraction of the
+        # per-call cost of 50 small draws a simulated second.
+        self._block = np.empty((0, 3))
+        self._next = 0
         self._pose_fn = pose_fn
         self.latency_s = latency_s
         self._pending: deque[PoseMeasurement] = deque()
@@ -44,7 +51,11 @@ class IdealPoseCamera:
         """[x m, y m, psi rad] measured from the true pose."""
         self.frames += 1
         self.detections += 1
-        return np.array([x, y, psi]) + self._rng.normal(0.0, 1.0, 3) * self.noise_std
+        if self._next == len(self._block):
+            self._block, self._next = self._rng.standard_normal((NOISE_BLOCK, 3)), 0
+        z = self._block[self._next]
+        self._next += 1
+        return np.array([x, y, psi]) + z * self.noise_std
 
     def measure_now(self) -> np.ndarray:
         """A measurement of the current true pose (needs pose_fn)."""
@@ -52,9 +63,11 @@ class IdealPoseCamera:
             raise ValueError("IdealPoseCamera.measure_now needs the pose_fn given at construction")
         return self.measure(*self._pose_fn()[:3])
 
-    def capture(self, t: float) -> None:
-        """Take a frame at time t (s); delivered latency_s later."""
-        self._pending.append(PoseMeasurement(t, t + self.latency_s, self.measure_now()))
+    def capture(self, t: float, truth: np.ndarray | None = None) -> None:
+        """Take a frame at time t (s) of the true pose ``truth`` ([x, y, psi, ...]; default
+        ``pose_fn()``, the pose now); delivered latency_s later."""
+        pose = self.measure_now() if truth is None else self.measure(truth[0], truth[1], truth[2])
+        self._pending.append(PoseMeasurement(t, t + self.latency_s, pose))
 
     @property
     def next_delivery_s(self) -> float:

@@ -37,17 +37,22 @@ class SafetyMonitor:
 
     def sample(self, x: float, y: float, obstacles_xy: np.ndarray) -> np.ndarray:
         """Record one sample; returns the clearance to each obstacle (m)."""
-        clear = np.empty(len(self.safety_radii_m))
-        for i, (ox, oy) in enumerate(obstacles_xy):
+        # Python floats, not NumPy: a few obstacles 50 times a simulated second.
+        x, y = float(x), float(y)
+        clear = []
+        any_inside = False
+        for i, (ox, oy) in enumerate(obstacles_xy.tolist()):
             c = math.hypot(x - ox, y - oy) - self.vehicle_radius_m - self.safety_radii_m[i]
-            clear[i] = c
+            clear.append(c)
             inside = c < 0.0
             if inside and not self._inside[i]:
                 self.collisions += 1
             self._inside[i] = inside
-            self.min_clearance_m = min(self.min_clearance_m, c)
-        self.violation_samples += bool(np.any(clear < 0.0))
-        return clear
+            any_inside |= inside
+            if c < self.min_clearance_m:
+                self.min_clearance_m = c
+        self.violation_samples += any_inside
+        return np.array(clear)
 
 
 def stats(values: list[float] | np.ndarray, keys: tuple[str, ...]) -> dict[str, float]:
@@ -169,10 +174,12 @@ class RunLog:
         sensors: dict,
         injected: dict,
         health: Health | None,
+        timing: dict[str, float],
     ) -> dict:
         """summary.json (docs/cli.md): ``status`` "completed", "diverged" or "stopped";
         ``divergence`` the PhysicsDiverged that ended the run, or None; ``health`` what the
-        autopilot did about faults (None for a controller without one)."""
+        autopilot did about faults (None for a controller without one); ``timing`` where the
+        wall time went (s: physics_s, solver_s, camera_s, sonar_s, other_s)."""
         tw = self.tw
         has_obstacles = self.n_obstacles > 0
         return {
@@ -195,6 +202,7 @@ class RunLog:
             "sim_s": float(sim_s),
             "wall_s": float(wall_s),
             "realtime_factor": float(sim_s / wall_s) if wall_s > 0 else None,
+            "timing": {k: float(v) for k, v in timing.items()},
             "seed": int(seed),
             "scenario": tw.scenario.scenario.name,
             "sensors": {**sensors, "control_cycles_without_pose": int(self.waiting)},
