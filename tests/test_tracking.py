@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from filterpy.common import Q_discrete_white_noise
 
-from controllers.tracking import ObstacleTrack, ObstacleTracker, TrackingConfig
+from controllers.tracking import ObstacleTrack, ObstacleTracker, TrackingConfig, largest_eigenvalue_2x2
 
 TS = 0.2  # s, control period: predict() every cycle
 SCAN = 2.0  # s, sonar scan period: update() every scan
@@ -345,3 +345,15 @@ def test_the_two_scan_start_velocity_variance_over_the_gap_follows_its_rule() ->
         np.testing.assert_allclose(track.kf.P[2, 2], 2 * r / dt**2 + extra, rtol=1e-12)
         np.testing.assert_allclose(track.velocity, [-1.0 / dt, 0.0], atol=1e-12)
     assert math.sqrt((a * dt / 2) ** 2) == pytest.approx(0.2) and math.sqrt(a**2 * TS * dt / 2) < 0.045
+
+
+def test_largest_eigenvalue_closed_form_is_lapacks() -> None:
+    """The safety radius's delta in closed form agrees with LAPACK's eigvalsh (which reads the
+    lower triangle) to a few ulp, on random covariances from round to nearly singular."""
+    rng = np.random.default_rng(3)
+    for _ in range(2000):
+        a = rng.normal(size=(2, 2)) * 10.0 ** rng.uniform(-4, 1)
+        p = a @ a.T + np.diag(rng.uniform(0, 1e-3, 2))
+        p[0, 1] += rng.normal() * 1e-18  # filterpy's products are symmetric only to rounding
+        want = float(np.linalg.eigvalsh(p)[-1])
+        assert largest_eigenvalue_2x2(p) == pytest.approx(want, rel=1e-13)
