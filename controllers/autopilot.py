@@ -98,6 +98,33 @@ def default_nmpc(config: AutopilotConfig) -> Nmpc:
     return Nmpc(config.nmpc, config.model, config.fins)
 
 
+class NmpcPool:
+    """NMPCs kept for the next run with the same configuration (a factory like
+    :func:`default_nmpc`): a study worker builds IPOPT's problem or loads the generated
+    solver's library once per configuration instead of once per run.
+
+    An NMPC holds no state of a run but its warm start, which the planner resets when it takes
+    one, so a run with a kept NMPC is the run with a new one, bit for bit
+    (tests/test_study.py). One run at a time may use a pool: two planners would share a solver.
+    """
+
+    def __init__(self, max_kept: int = 8) -> None:
+        self.max_kept = max_kept
+        self._kept: dict[tuple, Nmpc] = {}
+        self.built = 0  # NMPCs built (the rest were kept ones)
+
+    def __call__(self, config: AutopilotConfig) -> Nmpc:
+        key = (config.nmpc, config.model, config.fins)
+        nmpc = self._kept.pop(key, None)
+        if nmpc is None:
+            nmpc = default_nmpc(config)
+            self.built += 1
+        self._kept[key] = nmpc  # the most recent last
+        while len(self._kept) > self.max_kept:
+            self._kept.pop(next(iter(self._kept)))
+        return nmpc
+
+
 @dataclass
 class Health:
     """What the autopilot did about faults, for summary.json's ``faults.autopilot``.

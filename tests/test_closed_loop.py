@@ -210,3 +210,29 @@ def test_any_object_with_the_four_methods_can_be_the_controller() -> None:
     assert np.all(np.isnan(res.rows[:, cols.index("obs0_x_est")]))  # it reported no tracks
     assert s["travelled_m"] > 0.5  # 12 and 11 Hz drive it forward, as twin drive does
     assert s["timing"]["solver_s"] == 0.0  # no NMPC of the twin's ran: its time is the user's
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "sqp_codegen"])
+def test_a_kept_nmpc_gives_a_new_ones_run(solver: str) -> None:
+    """NmpcPool (what a study worker uses): the second run with a kept NMPC is, to the bit, the
+    run with a new one; the pool built one NMPC for both runs."""
+    from controllers.autopilot import NmpcPool
+
+    ov = {
+        "scenario.duration_s": "12",
+        "controller.solver": f'"{solver}"',
+        "sensors.camera.mode": '"ideal"',
+        "sensors.sonar.mode": '"ideal"',
+    }
+    sc = load_scenario(ROOT / "scenarios" / "paper_curve_1obs.toml", ov)
+    pool = NmpcPool()
+    ClosedLoop(sc, seed=3, make_nmpc=pool).run()
+    kept = ClosedLoop(sc, seed=4, make_nmpc=pool).run()
+    new = ClosedLoop(sc, seed=4).run()
+    assert pool.built == 1
+    assert {k: v for k, v in kept.summary.items() if k not in WALL_KEYS} == {
+        k: v for k, v in new.summary.items() if k not in WALL_KEYS
+    }
+    skip = kept.columns.index("nmpc_ms")
+    keep_cols = [i for i in range(len(kept.columns)) if i != skip]
+    np.testing.assert_array_equal(kept.rows[:, keep_cols], new.rows[:, keep_cols])

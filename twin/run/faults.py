@@ -447,13 +447,17 @@ class FaultyNmpc:
         return res
 
 
-def faulty_nmpc(injector: SolverFaultInjector, clock: Callable[[], float]) -> NmpcFactory | None:
-    """What builds the autopilot's NMPC with the injector's faults (None when it injects none:
-    the autopilot's own NMPC, untouched). ``clock()`` gives the vehicle's time at each solve."""
+def faulty_nmpc(
+    injector: SolverFaultInjector, clock: Callable[[], float], base: NmpcFactory | None = None
+) -> NmpcFactory | None:
+    """What builds the autopilot's NMPC with the injector's faults (``base``, default
+    :func:`controllers.autopilot.default_nmpc`, when it injects none: the autopilot's own NMPC,
+    untouched). ``clock()`` gives the vehicle's time at each solve."""
     if not injector.any:
-        return None
+        return base
 
     def make(config: AutopilotConfig) -> FaultyNmpc:
-        return FaultyNmpc(Nmpc(config.nmpc, config.model, config.fins), injector, clock)
+        nmpc = base(config) if base is not None else Nmpc(config.nmpc, config.model, config.fins)
+        return FaultyNmpc(nmpc, injector, clock)
 
     return make

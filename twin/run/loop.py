@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from controllers.autopilot import PATH_EXTENSION_M, Autopilot, Command
+from controllers.autopilot import PATH_EXTENSION_M, Autopilot, Command, NmpcFactory
 from controllers.guidance import SplinePath
 from twin.physics.sim import PhysicsDiverged, Twin
 from twin.physics.world import ARM_ACTUATORS
@@ -70,10 +70,17 @@ class ClosedLoop:
         seed: default the scenario's.
         controller: any object with the autopilot's four methods (see ``Controller``); default
             the paper's autopilot configured by the scenario's ``[controller]`` section.
+        make_nmpc: what builds the paper's autopilot's NMPC (default a new one;
+            controllers.autopilot.NmpcPool keeps them between runs, as study workers do).
     """
 
     def __init__(
-        self, scenario: Scenario, seed: int | None = None, controller: Controller | None = None
+        self,
+        scenario: Scenario,
+        seed: int | None = None,
+        controller: Controller | None = None,
+        *,
+        make_nmpc: NmpcFactory | None = None,
     ) -> None:
         sc = scenario
         self.sc = sc
@@ -92,7 +99,7 @@ class ClosedLoop:
                 autopilot_config(sc),
                 sc.path.waypoints,
                 sc.path.desired_speed_mps,
-                make_nmpc=faulty_nmpc(self.solver_faults, lambda: tw.time),
+                make_nmpc=faulty_nmpc(self.solver_faults, lambda: tw.time, make_nmpc),
             )
         )
         self._ran = False
