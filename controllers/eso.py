@@ -221,13 +221,14 @@ class ExtendedStateObserver:
         if meas is not None:
             rate_psi, rate_zeta, rate_chi = meas
         tanh = math.tanh
+        pi, two_pi = math.pi, _TWO_PI  # _wrap written out: a call per sub-step costs more than it
         for _ in range(n):
             if meas is None:
                 k_psi = k_zeta = k_chi = 0.0
             else:
                 # Errors against the interpolated measurement; the heading error is wrapped so a
                 # measurement jumping from +pi to -pi is a small error, not a 2 pi kick.
-                e_psi = _wrap(psi_hat - (psi_m + rate_psi * tau))
+                e_psi = pi - (pi - (psi_hat - (psi_m + rate_psi * tau))) % two_pi
                 e_zeta = zeta - rate_zeta * tau
                 e_chi = chi - rate_chi * tau
                 k_psi = tanh(lam * e_psi)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -74,12 +75,16 @@ def run_both(
         twin_traj.append(tw.truth())
 
     dist = paper_disturbance if disturbance_on else no_disturbance
+    return np.array(twin_traj), reference_trajectory(np.arange(n + 1) * dt, dist)
+
+
+def reference_trajectory(ts: np.ndarray, dist: Callable[[float], tuple[float, float, float]]) -> np.ndarray:
+    """The paper's model under ``steps_and_sines`` and ``dist`` from rest, sampled at ts (s)."""
 
     def rhs(t: float, s: np.ndarray) -> list[float]:
         return paper_rhs(*steps_and_sines(t), dist(t), s)
 
-    ts = np.arange(n + 1) * dt
-    ref = np.zeros((n + 1, 6))
+    ref = np.zeros((len(ts), 6))
     state = np.zeros(6)
     for t0, t1 in itertools.pairwise(STEP_TIMES):
         # Integrate each smooth piece on its own; the inputs are evaluated just inside it.
@@ -97,7 +102,7 @@ def run_both(
         assert sol.success
         ref[sel] = sol.y.T
         state = sol.y[:, -1]
-    return np.array(twin_traj), ref
+    return ref
 
 
 @pytest.mark.parametrize("integrator", ["euler", "rk4"])
