@@ -15,7 +15,10 @@ baseline policies (twin/env.py: the paper's autopilot and a random one) over N s
 ``drive`` is an open-loop drive: it holds the given fin frequencies and prints where the
 vehicle went. ``keys`` prints the scenario keys (all, or those under a prefix) with their
 defaults, allowed values and meanings (docs/scenarios.md's table). Exit codes: 0 after a completed
-run whatever its outcome, 2 bad input (one line), 1 internal error.
+run whatever its outcome, 2 bad input (one line), 1 internal error. An output directory another
+``twin run`` or ``twin study`` is writing (each holds a lock on it), and an output that cannot be
+written (a full disk, a quota, a file size limit), are exit 2 with one line too: the first
+touches nothing, the second keeps nothing half-written (a study keeps its whole runs and resumes).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from twin.io.outputs import (
     OutputDir,
@@ -48,6 +52,9 @@ from twin.scenario import (
     scenario_from_text,
     shown,
 )
+
+if TYPE_CHECKING:
+    from twin.study.runner import DirLock
 
 RUN_OUTPUTS = ("summary.json", "timeseries.csv", "recording.rrd")
 MAX_WORKERS = 256
@@ -176,6 +183,44 @@ class _SimProgress:
         self.bar.close()
 
 
+def _run_lock_path(out: Path) -> Path | None:
+    """Where ``twin run --out DIR`` holds its lock: in DIR if it exists (the run stages inside
+    it and renames each file in), else beside it in its parent (the run stages there and renames
+    the staging directory to DIR at the end); None while the parent does not exist (no run can
+    be under way on DIR then: a run creates the parents first)."""
+    if os.path.isdir(out):
+        from twin.study.runner import LOCK_NAME
+
+        return out / LOCK_NAME
+    if os.path.isdir(out.parent):
+        return out.parent / f".{out.name}.twin.lock"
+    return None
+
+
+def _lock_run(out: Path) -> DirLock | None:
+    """Take ``twin run``'s lock on ``out`` (a DirLock), or None if its place does not exist yet.
+
+    Raises:
+        ScenarioError: another command writes ``out`` (DirectoryBusy), or the lock file cannot
+            be created; one line.
+    """
+    from twin.study.runner import DirLock
+
+    path = _run_lock_path(out)
+    return None if path is None else DirLock.acquire(path, "twin run", "--out", out)
+
+
+def _cannot_write(out: Path, name: str, exc: OSError) -> ScenarioError:
+    """One line: the run's output ``name`` could not be written, nothing was kept, what to do."""
+    from twin.study.runner import ROOM, storage_message
+
+    room = ROOM.get(exc.errno or 0)
+    then = f"; {room}, then run it again" if room else ""
+    return ScenarioError(
+        f"{storage_message(f'--out {out}', str(out / name), exc)}; nothing of this run was kept{then}"
+    )
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     sets = _parse_sets(args.set)
     # Read once: the recording carries the very text the run was loaded from.
@@ -191,12 +236,23 @@ def _cmd_run(args: argparse.Namespace) -> int:
             check_viewer(args.connect or DEFAULT_VIEWER_URL)
         except ValueError as exc:
             raise ScenarioError(str(exc)) from None
-    from twin.run.loop import ClosedLoop  # the vehicle's software (CasADi, SciPy): after the checks
-
-    loop = ClosedLoop(sc, seed=args.seed)  # builds the world: a scenario error comes before any output
-    staged = OutputDir(out, RUN_OUTPUTS)  # from here on, any failure leaves nothing behind
-    progress = None
+    # One run writes DIR at a time: a second refuses here, at once, before it builds or stages
+    # anything (the lock file goes again whatever happens next).
+    lock = _lock_run(out)
     try:
+        from twin.run.loop import ClosedLoop  # the vehicle's software (CasADi, SciPy): after the checks
+
+        loop = ClosedLoop(sc, seed=args.seed)  # builds the world: a scenario error comes before any output
+        staged = OutputDir(out, RUN_OUTPUTS)  # from here on, any failure leaves nothing behind
+    except BaseException:
+        if lock is not None:
+            lock.release()
+        raise
+    progress = None
+    writing = None  # the output being written: an OSError then is about it, not the run
+    try:
+        if lock is None:  # DIR's parents did not exist: OutputDir has just made them
+            lock = _lock_run(out)
         progress = _SimProgress(sc.scenario.duration_s) if sys.stderr.isatty() else None
         recorder = None
         if record or args.connect is not None:
@@ -211,26 +267,49 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 overrides=sets,
             )
         result = None
+        unwritten = None  # why Rerun could not write recording.rrd whole
         try:
             result = loop.run(progress, recorder)
         finally:
             if recorder is not None:
                 try:
                     recorder.close(result.summary if result is not None else None)
-                except RuntimeError as exc:  # a live viewer that went away mid-run: say so, keep the file
-                    print(
-                        f"twin: warning: the recording was not fully delivered: {one_line(str(exc))}",
-                        file=sys.stderr,
-                    )
+                except RuntimeError as exc:
+                    # With no viewer, or Rerun naming its file writer, the file is what failed
+                    # (a full disk, say): it is incomplete. Else a live viewer that went away
+                    # mid-run: say so, keep the file.
+                    if record and (args.connect is None or "file-writer" in str(exc).lower()):
+                        unwritten = one_line(str(exc))
+                    else:
+                        print(
+                            f"twin: warning: the recording was not fully delivered: {one_line(str(exc))}",
+                            file=sys.stderr,
+                        )
+        if unwritten is not None:
+            raise _cannot_write(
+                out, "recording.rrd", OSError(None, f"Rerun's file writer failed ({unwritten})")
+            )
+        writing = "recording.rrd"
         if record:
             os.chmod(staged.path("recording.rrd"), 0o644)
+        writing = "timeseries.csv"
         write_atomic(staged.path("timeseries.csv"), timeseries_text(result.columns, result.rows))
+        writing = "summary.json"
         write_atomic(staged.path("summary.json"), summary_text(result.summary))
+        writing = ""  # moving them into DIR
         staged.commit()
-    except BaseException:
+        writing = None
+    except BaseException as exc:
+        if lock is not None:  # first: a lock file beside DIR is in a parent discard may remove
+            lock.release()
+            lock = None
         staged.discard()
+        if isinstance(exc, OSError) and writing is not None:
+            raise _cannot_write(out, writing, exc) from None
         raise
     finally:
+        if lock is not None:
+            lock.release()
         if progress is not None:
             progress.close()
     s = result.summary

@@ -11,10 +11,18 @@ to ``DIR/runs/<run id>/`` (``summary.json`` last: its presence marks the run as 
 only what is missing. ``DIR/study.json`` pins the study's definition: the same DIR with another
 study is refused. ``DIR/results.csv`` (one row per run) and ``DIR/report.md`` with
 ``DIR/figures/`` are rebuilt from the run directories at the end (twin.study.report).
+
+One driver writes a DIR at a time: it holds an exclusive lock on ``DIR/.twin.lock``
+(:class:`DirLock`, ``fcntl.flock``) for its lifetime, and a second ``twin study`` on the same DIR
+refuses before it touches anything. A run that cannot be stored (a full disk, a quota, a file size
+limit, any other OSError) ends the study with one line saying how many runs are done and that the
+same command resumes (:class:`StudyStorageError`); the runs stored before it are whole.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
 import os
 import re
@@ -36,6 +44,7 @@ from twin.study.report import write_results
 from twin.study.spec import Job, Study
 
 STUDY_OUTPUTS = ("study.json", "results.csv", "cells.csv", "report.md")
+LOCK_NAME = ".twin.lock"  # in an output directory: held (flock) by the command writing it
 RECORDING_TASKS_PER_WORKER = 20  # recorded runs a local worker process does before it is renewed
 
 
@@ -92,11 +101,21 @@ def run_job(job: Job) -> dict:
 
 def store(out: Path, res: dict) -> None:
     """Write one job's outputs into ``out/runs/<run id>/``: staged in a hidden sibling and moved
-    in, ``summary.json`` (or ``error.json``) last: its presence is what marks the run as done."""
+    in, ``summary.json`` (or ``error.json``) last: its presence is what marks the run as done.
+
+    Raises:
+        OSError: an output could not be written (a full disk, say); its ``filename`` is the file
+            in the run directory (or the run directory) that was being written, and nothing of
+            this run is left behind (the staging directory is removed).
+    """
     runs = out / "runs"
-    runs.mkdir(parents=True, exist_ok=True)
     d = runs / res["run_id"]
-    stage = Path(tempfile.mkdtemp(prefix=f".{res['run_id'][:40]}.", dir=runs))
+    target = d  # what is being written, for the error: the run directory, then each file
+    try:
+        runs.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=f".{res['run_id'][:40]}.", dir=runs))
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror, str(target)) from exc
     try:
         files: list[tuple[str, str | bytes]] = []
         if "error" in res:
@@ -107,7 +126,9 @@ def store(out: Path, res: dict) -> None:
                 files.append(("recording.rrd", res["recording"]))
             files.append(("summary.json", summary_text(res["summary"])))
         for name, data in files:
+            target = d / name
             write_atomic(stage / name, data)
+        target = d
         if not os.path.lexists(d):
             os.chmod(stage, 0o755)
             os.rename(stage, d)  # the run directory appears whole
@@ -116,6 +137,8 @@ def store(out: Path, res: dict) -> None:
             os.replace(stage / name, d / name)
         if "error" not in res:
             (d / "error.json").unlink(missing_ok=True)
+    except OSError as exc:  # OSError(errno, ...) keeps the subclass (FileNotFoundError, ...)
+        raise OSError(exc.errno, exc.strerror, str(target)) from exc
     finally:
         shutil.rmtree(stage, ignore_errors=True)
 
@@ -135,8 +158,156 @@ def _clean_temporaries(out: Path) -> None:
         for tmp in runs.glob("*/.*"):
             tmp.unlink(missing_ok=True)
     for tmp in out.glob(".*"):
-        if tmp.is_file():
+        # Locks are live (this driver's own, or a `twin run`'s beside its new directory): kept.
+        if tmp.is_file() and not tmp.name.endswith(LOCK_NAME):
             tmp.unlink(missing_ok=True)
+
+
+# ------------------------------------------------------------------- one writer per directory
+class DirectoryBusy(ScenarioError):
+    """Another ``twin`` command holds the lock of the output directory (exit 2, one line)."""
+
+
+class DirLock:
+    """An exclusive advisory lock on a lock file, held while one command writes an output
+    directory, so that a second command on the same directory refuses at once instead of
+    running everything again beside the first.
+
+    The lock is ``fcntl.flock`` on an open file: the kernel releases it when its holder exits,
+    however it exits (SIGKILL included), so a lock file left by a dead process never blocks.
+    The file holds the holder's pid and command, for the second command's message. It is
+    removed on :meth:`release` while still locked; :meth:`acquire` checks after locking that the
+    file it locked is still the one at ``path`` (one removed meanwhile by a holder that was
+    finishing is opened afresh), so two commands never both hold "the" lock.
+    """
+
+    def __init__(self, path: Path, fd: int) -> None:
+        self.path, self._fd = path, fd
+
+    @classmethod
+    def acquire(cls, path: Path, command: str, flag: str, out: Path) -> DirLock:
+        """Lock ``path`` (created if missing; its directory must exist) for ``command``.
+
+        Args:
+            path: the lock file.
+            command: what holds it, for another command's message (``twin study``).
+            flag, out: the flag and directory a message names (``--out DIR``).
+
+        Raises:
+            DirectoryBusy: another process holds it; one line naming ``out``, the command and
+                its pid. Nothing is written then (the existing lock file is only opened).
+            ScenarioError: the lock file cannot be created (one line).
+        """
+        where = f"{flag} {one_line(str(out))}"
+        while True:
+            try:
+                fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            except OSError as exc:
+                raise ScenarioError(f"{where}: cannot write there: {exc.strerror or exc}") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _lock_holder(fd)
+                os.close(fd)
+                raise DirectoryBusy(
+                    f"{where}: another {holder} is running on this directory; wait for it to end, "
+                    f"or use another {flag}"
+                ) from None
+            except OSError as exc:  # a file system without locks: say so rather than run unguarded
+                os.close(fd)
+                raise ScenarioError(
+                    f"{where}: cannot lock {one_line(path.name)} there: {exc.strerror or exc}"
+                ) from None
+            try:
+                same = os.path.samestat(os.fstat(fd), os.stat(path))
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)  # a finishing holder removed that file after this one opened it: again
+        try:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()} {command}\n".encode())
+        except OSError:  # a full disk: the lock holds all the same, only its message lacks the pid
+            pass
+        return cls(path, fd)
+
+    def release(self) -> None:
+        """Remove the lock file (while still holding it) and unlock. Releasing twice does nothing."""
+        if self._fd < 0:
+            return
+        try:
+            if os.path.samestat(os.fstat(self._fd), os.stat(self.path)):
+                os.unlink(self.path)
+        except OSError:  # removed by hand meanwhile: nothing to remove
+            pass
+        os.close(self._fd)
+        self._fd = -1
+
+
+def _lock_holder(fd: int) -> str:
+    """The holder a lock file names, for a message: "`twin study` (pid 123)"; or "`twin`
+    command" while it names none (its holder has just locked it and not yet written it)."""
+    try:
+        text = os.pread(fd, 200, 0).decode("utf-8", "replace").split()
+    except OSError:
+        text = []
+    if len(text) >= 2 and text[0].isdigit():
+        return f"`{one_line(' '.join(text[1:]))}` (pid {text[0]})"
+    return "`twin` command"
+
+
+def lock_out(out: Path, command: str, flag: str = "--out") -> DirLock:
+    """Create ``out`` if missing and take its lock (``out/.twin.lock``) for ``command``.
+
+    Raises:
+        DirectoryBusy: another command writes ``out`` (nothing is written into it then).
+        ScenarioError: ``out`` cannot be created or locked.
+    """
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ScenarioError(
+            f"{flag} {one_line(str(out))}: cannot write there: {exc.strerror or exc}"
+        ) from None
+    return DirLock.acquire(out / LOCK_NAME, command, flag, out)
+
+
+# ---------------------------------------------------------------------------- storage errors
+class StudyStorageError(ScenarioError):
+    """A study's output could not be written (a full disk, a quota, a file size limit, or any
+    other OSError): one line naming DIR, the file, the runs done and how to resume."""
+
+
+# Errors a user clears by making room; what to do about each, before running the command again.
+ROOM = {
+    errno.ENOSPC: "free some space on its file system",
+    errno.EDQUOT: "free some space within the disk quota",
+    errno.EFBIG: "raise the file size limit (ulimit -f)",
+}
+
+
+def storage_message(flag_out: str, what: str, exc: OSError) -> str:
+    """``--out DIR: cannot write WHAT: No space left on device`` (one line; the start of every
+    message about an output that could not be written)."""
+    return f"{flag_out}: cannot write {one_line(what)}: {one_line(exc.strerror or str(exc))}"
+
+
+def _storage_error(out: Path, what: str, exc: OSError, done: int, total: int) -> StudyStorageError:
+    room = ROOM.get(exc.errno or 0)
+    then = f"{room}, then run" if room else "run"
+    return StudyStorageError(
+        f"{storage_message(f'--out {out}', what, exc)}; {done} of {total} runs are done and kept; "
+        f"{then} the same command again to resume"
+    )
+
+
+class _StoreFailed(Exception):
+    """A run's outputs could not be stored: ends the study (raised through the executor)."""
+
+    def __init__(self, run_id: str, error: OSError) -> None:
+        super().__init__(run_id, error)
+        self.run_id, self.error = run_id, error
 
 
 # ------------------------------------------------------------------------------------ executors
@@ -399,8 +570,16 @@ class StudyOutcome:
     out: Path
 
 
-def prepare_out(study: Study, out: Path) -> None:
-    """Create ``out`` (or check an existing one belongs to this study) and pin ``study.json``."""
+def _check_out(study: Study, out: Path) -> None:
+    """Refuse an ``out`` that cannot take ``study`` (read only: nothing is written).
+
+    The lock file, and a ``study.json`` being written (its dot-named temporary), are no sign of
+    something else in the directory: a driver that has just started, or was killed as it
+    started, leaves them.
+
+    Raises:
+        ScenarioError: one line naming ``--out`` and what is wrong.
+    """
     pin = out / "study.json"
     check_output_path(out, STUDY_OUTPUTS)
     if os.path.lexists(out / "runs") and not os.path.isdir(out / "runs"):
@@ -417,13 +596,34 @@ def prepare_out(study: Study, out: Path) -> None:
                 f"--out {out}: holds study {old.get('identity', {}).get('name')!r} made from a different "
                 f"study file or scenario ({old.get('source')}); use another --out or remove it"
             )
-    elif out.is_dir() and any(out.iterdir()):
+    elif out.is_dir() and any(
+        p.name != LOCK_NAME and not p.name.startswith(".study.json.") for p in out.iterdir()
+    ):
         raise ScenarioError(f"--out {out}: is not empty and holds no study; use an empty or new directory")
+
+
+def _pin(study: Study, out: Path) -> None:
+    """Create ``out`` if missing and write ``study.json`` (raises OSError)."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(
+        out / "study.json",
+        json.dumps({"source": study.source, "identity": study.identity()}, indent=1) + "\n",
+    )
+
+
+def prepare_out(study: Study, out: Path) -> None:
+    """Create ``out`` (or check an existing one belongs to this study) and pin ``study.json``.
+
+    It takes no lock: :func:`run_study` holds ``out``'s lock around it.
+
+    Raises:
+        ScenarioError: ``out`` is not this study's, or cannot be written (one line).
+    """
+    _check_out(study, out)
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        write_atomic(pin, json.dumps({"source": study.source, "identity": study.identity()}, indent=1) + "\n")
+        _pin(study, out)
     except OSError as exc:
-        raise ScenarioError(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
+        raise ScenarioError(storage_message(f"--out {out}", "study.json", exc)) from None
 
 
 def run_study(
@@ -436,11 +636,20 @@ def run_study(
 ) -> StudyOutcome:
     """Run every missing job of ``study`` into ``out`` and write results.csv and report.md.
 
+    ``out`` is locked for the whole call (:func:`lock_out`): a second driver on it refuses
+    before it writes, cleans or runs anything.
+
     Args:
         workers: parallel runs (default: the number of cores).
         ray_address: False for the local pool; None for a local Ray; ``"auto"`` or an address.
         record: keep one ``recording.rrd`` per run.
         progress: show tqdm's bar (runs done / total, failures, ETA).
+
+    Raises:
+        DirectoryBusy: another driver is running on ``out``.
+        StudyStorageError: an output could not be written (a full disk, say); the runs stored
+            before are whole, and the same call resumes.
+        ScenarioError: bad input (one line), before anything is written.
     """
     workers = workers or os.cpu_count() or 1
     jobs = study.jobs(record)
@@ -449,7 +658,35 @@ def run_study(
         _import_ray()  # checked before anything is written
         if ray_address:
             check_ray_address(ray_address)
-    prepare_out(study, out)
+    # Checked once before the lock, so that a directory that is not this study's gets no lock
+    # file, and again under it (another driver may have changed it in between).
+    _check_out(study, out)
+    lock = lock_out(out, "twin study")
+    try:
+        _check_out(study, out)
+        return _run_locked(study, out, jobs, workers, ray_address, use_ray, progress)
+    finally:
+        lock.release()
+
+
+def _run_locked(
+    study: Study,
+    out: Path,
+    jobs: list[Job],
+    workers: int,
+    ray_address: str | bool | None,
+    use_ray: bool,
+    progress: bool,
+) -> StudyOutcome:
+    """run_study's work, with ``out`` checked and locked."""
+
+    def done() -> int:
+        return sum(_done(out, j) for j in jobs)
+
+    try:
+        _pin(study, out)
+    except OSError as exc:
+        raise _storage_error(out, "study.json", exc, done(), len(jobs)) from None
     _clean_temporaries(out)
     # Seed-major order: a study stopped part-way has the same seeds done in every cell, so its
     # partial report compares like with like. The order changes nothing in any run.
@@ -463,7 +700,10 @@ def run_study(
     counts = {"ran": 0, "failed": failed}
 
     def on_result(res: dict) -> None:
-        store(out, res)
+        try:
+            store(out, res)
+        except OSError as exc:  # the study ends here: the executor stops its runs in flight
+            raise _StoreFailed(res["run_id"], exc) from exc
         counts["ran"] += 1
         if "error" in res:
             counts["failed"] += 1
@@ -479,8 +719,30 @@ def run_study(
                 lost = _ray(todo, ray_address or None, workers, on_result)
             else:
                 _local(todo, min(workers, len(todo)), on_result)
-    finally:
+    except BaseException as exc:
         if bar is not None:
             bar.close()
+        try:  # the results of the runs stored so far, as after an interruption
+            write_results(study, out)
+        except OSError:  # likely on a full disk: the first failure is the one to report
+            pass
+        if isinstance(exc, _StoreFailed):
+            what = _relative(Path(exc.error.filename or out / "runs" / exc.run_id), out)
+            raise _storage_error(out, what, exc.error, done(), len(jobs)) from None
+        raise
+    if bar is not None:
+        bar.close()
+    try:
         write_results(study, out)
+    except OSError as exc:
+        what = "the results (results.csv, cells.csv, report.md, figures/)"
+        raise _storage_error(out, what, exc, done(), len(jobs)) from None
     return StudyOutcome(len(jobs), len(jobs) - len(todo), counts["ran"], counts["failed"], lost, out)
+
+
+def _relative(path: Path, out: Path) -> str:
+    """``path`` as it lies under ``out`` (``runs/<run id>/timeseries.csv``), else as it is."""
+    try:
+        return path.relative_to(out).as_posix()
+    except ValueError:
+        return str(path)
