@@ -18,8 +18,8 @@ frustum that is exactly that window of the full image (pixel for pixel), which c
 fraction of a full frame on a CPU renderer. A frame whose ROI misses the marker falls back
 to the full frame at once (counted in ``full_frames``).
 
-Rendering cost. On the CPU renderer (Mesa llvmpipe) a tracking-window frame's cost is the
-triangles drawn, hardly the pixels: at the model's 28 x 16 facets a thruster cylinder 6 px wide
+Rendering cost. On the CPU renderer (Mesa llvmpipe) a tracking-window frame's cost is mostly the
+triangles drawn: at the model's 28 x 16 facets a thruster cylinder 6 px wide
 cost half as much as the whole textured floor under the window. Each image size has its own GL and
 MuJoCo render context (``_View``) whose round geoms (spheres, ellipsoids, cylinders, capsules)
 are tessellated only as finely as this camera resolves them: every facet within
@@ -29,6 +29,22 @@ marker is drawn pixel for pixel as before and the poses do not change (tests/tes
 The context's offscreen buffer is the image's own size, the scene skips sites, and the frame,
 its grey image and its noise live in preallocated buffers. The detector drops candidate
 contours that are too short or too long to be the marker (``_CONTOUR_SIDES``).
+
+Where a tracking window's 4-5 ms go (128 x 128 px of the 1280 x 960 image, the paper scene, a
+shared 2-core machine; ``bench/bench_camera.py --breakdown``): half in ``mjr_render``, where
+llvmpipe transforms, lights and bins the triangles on the calling thread, half in
+``mjr_readPixels``, which waits for its threads to rasterise them. The vehicle is 70 % of it
+(30 geoms; its boxes have 6 x 16 quads each, the marker's 13 among them, and the transparent
+fins and flippers are drawn twice), the floor under the whole window a quarter (its trilinear
+texture most of that), the frame itself (clear, read-out) 4 %. The walls and the obstacles out
+of view are cheap: llvmpipe clips their triangles early. Dropping the geoms whose bounding sphere
+lies outside the window's frustum was measured: exact (the same pixels, the same poses), but the
+test cost more than it saved (0.04-0.07 ms a frame slower over 600 frames), so it is not done.
+The rest is what the window shows; fewer of its triangles or pixels make another image
+(``box_quads`` = 1: 1.1 ms less, poses moved by up to 0.3 mm; a smaller window: another
+frustum, other rounding in a few pixels, other noise). The frame's other costs are the 16 384
+normal draws (0.4 ms: the same numbers in the same order keep the poses), detection (0.9 ms)
+and, in plain floats, the pose (0.1 ms).
 
 Occlusion (a fault). ``occlusion_fraction`` > 0 lays a strip of uniform grey over the marker's
 stern part, as a cable or the manipulator lying across it: that fraction of the black square's
@@ -450,12 +466,12 @@ class OverheadCamera:
         if p.image_noise_std > 0.0:
             z, noisy = view.noise64, view.noise32
             self._rng.standard_normal(out=z)
-            z *= p.image_noise_std  # normal(0, std) draws 0 + std * standard_normal
-            np.copyto(noisy, z, casting="same_kind")
+            # normal(0, std) draws 0 + std * standard_normal: the product in float64, then float32
+            np.multiply(z, p.image_noise_std, out=noisy, casting="same_kind")
             noisy += grey
-            np.clip(noisy, 0.0, 255.0, out=noisy)
+            # Clipped in float32, then truncated to 8 bits (as astype(uint8)) on the way out.
+            np.clip(noisy, 0.0, 255.0, out=view.grey_buf, casting="unsafe")
             grey = view.grey_buf
-            np.copyto(grey, noisy, casting="unsafe")  # truncation, as astype(uint8)
         return grey
 
     def _detect(self, grey: np.ndarray, detector: cv2.aruco.ArucoDetector) -> np.ndarray | None:
@@ -472,8 +488,9 @@ class OverheadCamera:
         if self._roi is None or self._last_px is None:
             return None
         s = self._roi_side
-        c0 = int(np.clip(round(self._last_px[0] - s / 2), 0, self.params.width - s))
-        r0 = int(np.clip(round(self._last_px[1] - s / 2), 0, self.params.height - s))
+        # Python's min/max on the rounded ints: np.clip's per-call cost is 20 us a coordinate here.
+        c0 = min(max(round(float(self._last_px[0]) - s / 2), 0), self.params.width - s)
+        r0 = min(max(round(float(self._last_px[1]) - s / 2), 0), self.params.height - s)
         return c0, r0, s, s
 
     def measure_now(self) -> np.ndarray | None:
@@ -547,16 +564,23 @@ class OverheadCamera:
         own image; on the hull row 0 lies toward the bow and column 0 to port (ubvms.xml), so
         top-left is the bow-port corner.
         """
-        rays = self.pixel_rays(corners)
-        lam = (self.plane_z - self._cam_pos[2]) / rays[:, 2]
-        p = self._cam_pos[None, :2] + lam[:, None] * rays[:, :2]  # (4, 2) world corners
-        bow = 0.5 * (p[0] + p[1]) - 0.5 * (p[3] + p[2])  # stern -> bow: body +x
-        port = 0.5 * (p[0] + p[3]) - 0.5 * (p[1] + p[2])  # starboard -> port: body +y
+        # pixel_rays' arithmetic, then the rest on four points in Python floats: the same IEEE
+        # operations in the same order as NumPy's elementwise ones (and its sums over four rows),
+        # so the same bits (tests/test_camera.py), without twenty NumPy calls on 4 x 2 arrays:
+        # 0.09 ms a frame instead of 0.2.
+        f, (c0, r0) = self.focal_px, self.principal_px.tolist()
+        d_cv = np.array([((u - c0) / f, (v - r0) / f, 1.0) for u, v in corners.tolist()])
+        rays = (d_cv @ self._r_world_cv.T).tolist()  # the same product as pixel_rays'
+        ex, ey, ez = self._cam_pos.tolist()
+        h = self.plane_z - ez
+        p = [(ex + (h / rz) * rx, ey + (h / rz) * ry) for rx, ry, rz in rays]  # world corners
+        (x0, y0), (x1, y1), (x2, y2), (x3, y3) = p
+        bow = (0.5 * (x0 + x1) - 0.5 * (x3 + x2), 0.5 * (y0 + y1) - 0.5 * (y3 + y2))  # stern -> bow: +x
+        port = (0.5 * (x0 + x3) - 0.5 * (x1 + x2), 0.5 * (y0 + y3) - 0.5 * (y1 + y2))  # starboard -> port
         a = math.atan2(bow[1], bow[0])
         b = math.atan2(port[1], port[0]) - math.pi / 2
         psi = math.atan2(math.sin(a) + math.sin(b), math.cos(a) + math.cos(b))  # mean of the two axes
-        c = p.mean(axis=0)
-        return np.array([c[0], c[1], psi])
+        return np.array([(x0 + x1 + x2 + x3) / 4.0, (y0 + y1 + y2 + y3) / 4.0, psi])
 
     # ------------------------------------------------------------------ the sensor's clock
 

@@ -469,3 +469,38 @@ def test_occluder_is_painted_on_the_marker() -> None:
         assert abs(painted.sum() - depth * across) < 0.5 * (depth + across)  # the strip's area
         assert np.all((full_b[painted] >= 160) & (full_b[painted] <= 180))  # OCCLUDER_GREY, noise std 2
         np.testing.assert_array_equal(roi_a != roi_b, painted[r0 : r0 + rows, c0 : c0 + cols])
+
+
+# ---------------------------------------------------------------------- the pose from the corners
+
+
+def test_pose_in_plain_floats_is_numpys_pose() -> None:
+    """The pose from the corners (its arithmetic in Python floats) is the NumPy formula's to the
+    bit: rays on the marker plane, the axes' mean heading, the corners' mean; random squares all
+    over the image, the model's camera and tilted ones."""
+    tw = _twin("paper_curve_1obs")
+    cam = OverheadCamera(tw.model, tw.data, CameraParams(roi_px=0), np.random.default_rng(0))
+    cam.close()  # the geometry needs no rendering
+
+    def numpy_pose(corners: np.ndarray) -> np.ndarray:
+        rays = cam.pixel_rays(corners)
+        lam = (cam.plane_z - cam._cam_pos[2]) / rays[:, 2]
+        p = cam._cam_pos[None, :2] + lam[:, None] * rays[:, :2]
+        bow = 0.5 * (p[0] + p[1]) - 0.5 * (p[3] + p[2])
+        port = 0.5 * (p[0] + p[3]) - 0.5 * (p[1] + p[2])
+        a = math.atan2(bow[1], bow[0])
+        b = math.atan2(port[1], port[0]) - math.pi / 2
+        c = p.mean(axis=0)
+        return np.array([c[0], c[1], math.atan2(math.sin(a) + math.sin(b), math.cos(a) + math.cos(b))])
+
+    rng = np.random.default_rng(13)
+    square = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    for k in range(3000):
+        if k == 1000:  # tilted cameras, elsewhere
+            cam._cam_pos = cam._cam_pos + rng.normal(0.0, 1.0, 3)
+        if k >= 1000:
+            cam._r_world_cv = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        psi, side = rng.uniform(-math.pi, math.pi), rng.uniform(5.0, 60.0)
+        rot = np.array([[math.cos(psi), -math.sin(psi)], [math.sin(psi), math.cos(psi)]])
+        corners = rng.uniform(0.0, 1280.0, 2) + 0.5 * side * square @ rot.T + rng.normal(0.0, 0.3, (4, 2))
+        np.testing.assert_array_equal(cam._pose_from_corners(corners), numpy_pose(corners))
