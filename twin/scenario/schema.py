@@ -230,12 +230,12 @@ class ControllerConfig:
         True, "predict obstacles over the horizon with the KF velocity (off: hold them)"
     )
     solver: str = setting(
-        "ipopt",
-        "NMPC solver (controllers/nmpc.py), all giving IPOPT's input to ~1e-6: ipopt (the paper's, "
-        "the reference); sqp (CasADi sqpmethod + qrqp, in-process, ~2x faster); sqp_codegen (the "
-        "same generated as C, compiled once per problem structure and cached in $UBVMS_CACHE_DIR "
-        "or ~/.cache/ubvms-twin, ~15x faster at Nc = 1, ~8x at Nc = 5; needs a C compiler the "
-        "first time). At Nc = 25 none is faster than ipopt",
+        "sqp_codegen",
+        "NMPC solver (controllers/nmpc.py), all giving IPOPT's input to ~1e-6: sqp_codegen (the "
+        "default: CasADi's sqpmethod + qrqp generated as C, compiled once per problem structure "
+        "and cached in $UBVMS_CACHE_DIR or ~/.cache/ubvms-twin, ~15x faster than ipopt at Nc = 1, "
+        "~8x at Nc = 5; needs a C compiler the first time); sqp (the same in-process, ~2x "
+        "faster); ipopt (the paper's, the reference). At Nc = 25 none is faster than ipopt",
         choices=("ipopt", "sqp", "sqp_codegen"),
     )
     ts_s: float = setting(0.2, "control period Ts (s)", ge=0.01, le=2.0)
