@@ -480,8 +480,9 @@ def horizon_reference(
     u = np.full_like(r, speed_mps)
     v = np.zeros_like(r)
     if model.d22 > 0.0:  # without sway damping there is no steady sway: keep v = 0
-        for _ in range(8):
-            v = np.clip((sway_force_n - model.m11 * u * r) / model.d22, -0.9 * speed_mps, 0.9 * speed_mps)
+        lo, hi = -0.9 * speed_mps, 0.9 * speed_mps
+        for _ in range(8):  # np.minimum / np.maximum: np.clip's bits at a fraction of its call cost
+            v = np.minimum(np.maximum((sway_force_n - model.m11 * u * r) / model.d22, lo), hi)
             u = np.sqrt(speed_mps**2 - v**2)
     beta = np.arctan2(v, u)
     xref = np.empty((len(r), 6))
