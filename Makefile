@@ -45,18 +45,25 @@ lint: $(VENV)/.installed-test
 
 # The performance figures of the README, each side by side with its reference in one process:
 # NMPC solvers, physics paths, closed-loop real-time factors, Table 2's wall time, Nc = 1/5/25,
-# memory over many runs, the learning environment's steps/s beside twin run.
+# memory over many runs, the learning environment's steps/s beside twin run; each run's wall time
+# over its physics and solves, the camera's frame, the physics step's fidelity at coarser steps,
+# how cost grows with the work, and studies on 1 and 2 workers and on Ray.
 bench: $(VENV)/.installed
 	$(BIN)/python bench/bench_nmpc.py
 	$(BIN)/python bench/bench_physics.py
 	$(BIN)/python bench/bench_physics.py --integrator rk4
 	$(BIN)/python bench/bench_sensors.py
-	$(BIN)/python bench/bench_sensors.py --solver sqp_codegen
+	$(BIN)/python bench/bench_sensors.py --solver ipopt
 	$(BIN)/python bench/bench_realistic.py
 	$(BIN)/python bench/bench_loop.py
 	$(BIN)/python bench/bench_recording.py
 	$(BIN)/python bench/bench_memory.py
 	$(BIN)/python bench/bench_env.py
+	$(BIN)/python bench/bench_limit.py
+	$(BIN)/python bench/bench_camera.py
+	$(BIN)/python bench/bench_timestep.py
+	$(BIN)/python bench/bench_scaling.py
+	$(BIN)/python bench/bench_study_scaling.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache build *.egg-info

@@ -1,0 +1,97 @@
+"""Does a study scale with its workers? Runs per minute on 1 and 2 local workers and on Ray.
+
+    python bench/bench_study_scaling.py [--seeds 4] [--solver sqp_codegen] [--skip-ray]
+
+Table 2's study file (scenarios/studies/table2.toml: ideal sensors, 3 scenarios x prior on/off)
+at its first ``--seeds`` seeds, with ``controller.solver`` added to its [fixed] section, run
+by ``twin study`` three times one after the other in this command: ``--workers 1``,
+``--workers 2``, and ``--ray --workers 2`` (a local Ray started by the command). Each is a fresh
+output directory, so every run is done. Printed: wall time of the whole command, runs per
+minute, the speed-up from 1 to 2 workers (target at least 1.8) and Ray's runs per minute
+against the local pool's at 2 workers (target within 10 %). The results of the three must be
+equal (the machine's timings aside): the command checks it.
+
+Then the full Table 2 (300 runs) on 2 workers, if ``--table2`` is given: its wall time (target
+at most 3 minutes on this machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _study(directory: Path, solver: str) -> Path:
+    text = (ROOT / "scenarios" / "studies" / "table2.toml").read_text(encoding="utf-8")
+    text = text.replace("[fixed]\n", f'[fixed]\ncontroller.solver = "{solver}"\n', 1)
+    text = text.replace('"../', f'"{ROOT / "scenarios"}/')
+    path = directory / "table2_scaling.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def _run(study: Path, out: Path, flags: list[str], seeds: int | None) -> tuple[float, list[dict]]:
+    """``twin study`` with ``flags``: its wall time (s) and results.csv rows."""
+    from twin.study import read_results
+
+    cmd = [sys.executable, "-m", "twin.cli", "study", str(study), "--out", str(out), *flags]
+    if seeds is not None:
+        cmd += ["--seeds", str(seeds)]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        print(proc.stderr[-2000:])
+        raise SystemExit(f"twin study {' '.join(flags)} failed (exit {proc.returncode})")
+    return wall, read_results(out / "results.csv")
+
+
+def _method_figures(rows: list[dict]) -> list[dict]:
+    from twin.study import TIMING_COLUMNS
+
+    return sorted(
+        ({k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows), key=lambda r: r["run_id"]
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=4, help="seeds of Table 2 per row (6 runs a seed)")
+    parser.add_argument("--solver", default="sqp_codegen")
+    parser.add_argument("--skip-ray", action="store_true")
+    parser.add_argument("--table2", action="store_true", help="also the whole of Table 2 on 2 workers")
+    args = parser.parse_args()
+    modes = [("1 worker", ["--workers", "1"]), ("2 workers", ["--workers", "2"])]
+    if not args.skip_ray:
+        modes.append(("Ray, 2 workers", ["--ray", "--workers", "2"]))
+    with tempfile.TemporaryDirectory(prefix="bench-scaling-") as tmp:
+        study = _study(Path(tmp), args.solver)
+        _run(study, Path(tmp) / "warm", ["--workers", "1"], 1)  # the solver's compile, once
+        results = {}
+        print("| how | runs | wall (s) | runs per minute |")
+        print("|---|---|---|---|")
+        for name, flags in modes:
+            wall, rows = _run(study, Path(tmp) / name.replace(" ", "_").replace(",", ""), flags, args.seeds)
+            results[name] = (wall, rows)
+            print(f"| {name} | {len(rows)} | {wall:.1f} | {60.0 * len(rows) / wall:.1f} |", flush=True)
+        rate = {k: len(rows) / wall for k, (wall, rows) in results.items()}
+        print(f"\n2 workers / 1 worker: {rate['2 workers'] / rate['1 worker']:.2f}x (target at least 1.8)")
+        if "Ray, 2 workers" in rate:
+            ray = rate["Ray, 2 workers"] / rate["2 workers"]
+            print(f"Ray / local pool at 2 workers: {ray:.2f} (target 0.9 or more)")
+        first = _method_figures(next(iter(results.values()))[1])
+        same = all(_method_figures(rows) == first for _, rows in results.values())
+        print(f"results equal across the three: {'yes' if same else 'NO'}")
+        if args.table2:
+            wall, rows = _run(study, Path(tmp) / "table2", ["--workers", "2"], None)
+            print(f"\nTable 2, {len(rows)} runs on 2 workers: {wall:.0f} s (target at most 180 s)")
+
+
+if __name__ == "__main__":
+    main()
