@@ -16,6 +16,7 @@ Nc = 1, 5, 25 with the fast solver.
 from __future__ import annotations
 
 import argparse
+import re
 import statistics
 import subprocess
 import sys
@@ -69,7 +70,10 @@ def table2(solvers: list[str], seeds: int, workers: int = 2) -> None:
     walls = {}
     with tempfile.TemporaryDirectory() as tmp:
         for solver in solvers:
-            body = src.replace("[fixed]\n", f'[fixed]\ncontroller.solver = "{solver}"\n', 1)
+            # The shipped file pins the solver it was measured with: this run's replaces it.
+            body = re.sub(r'(?m)^controller\.solver = .*$', f'controller.solver = "{solver}"', src, count=1)
+            if body == src and f'controller.solver = "{solver}"' not in src:
+                body = src.replace("[fixed]\n", f'[fixed]\ncontroller.solver = "{solver}"\n', 1)
             study = _study_file(Path(tmp), f"table2_{solver}", body)
             wall, rows = _run_study(study, Path(tmp) / f"out_{solver}", workers, seeds)
             ok = sum(r["success"] == "true" for r in rows)

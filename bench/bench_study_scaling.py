@@ -3,7 +3,7 @@
     python bench/bench_study_scaling.py [--seeds 4] [--solver sqp_codegen] [--skip-ray]
 
 Table 2's study file (scenarios/studies/table2.toml: ideal sensors, 3 scenarios x prior on/off)
-at its first ``--seeds`` seeds, with ``controller.solver`` added to its [fixed] section, run
+at its first ``--seeds`` seeds, with its pinned ``controller.solver`` set to ``--solver``, run
 by ``twin study`` three times one after the other in this command: ``--workers 1``,
 ``--workers 2``, and ``--ray --workers 2`` (a local Ray started by the command). Each is a fresh
 output directory, so every run is done. Printed: wall time of the whole command, runs per
@@ -29,7 +29,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def _study(directory: Path, solver: str) -> Path:
     text = (ROOT / "scenarios" / "studies" / "table2.toml").read_text(encoding="utf-8")
-    text = text.replace("[fixed]\n", f'[fixed]\ncontroller.solver = "{solver}"\n', 1)
+    pinned = 'controller.solver = "ipopt"\n'  # the shipped study pins the solver it was measured with
+    if pinned not in text:
+        raise SystemExit(f"table2.toml no longer pins {pinned.strip()}: update this benchmark")
+    text = text.replace(pinned, f'controller.solver = "{solver}"\n', 1)
     text = text.replace('"../', f'"{ROOT / "scenarios"}/')
     path = directory / "table2_scaling.toml"
     path.write_text(text, encoding="utf-8")
