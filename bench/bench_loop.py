@@ -71,7 +71,7 @@ def table2(solvers: list[str], seeds: int, workers: int = 2) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for solver in solvers:
             # The shipped file pins the solver it was measured with: this run's replaces it.
-            body = re.sub(r'(?m)^controller\.solver = .*$', f'controller.solver = "{solver}"', src, count=1)
+            body = re.sub(r"(?m)^controller\.solver = .*$", f'controller.solver = "{solver}"', src, count=1)
             if body == src and f'controller.solver = "{solver}"' not in src:
                 body = src.replace("[fixed]\n", f'[fixed]\ncontroller.solver = "{solver}"\n', 1)
             study = _study_file(Path(tmp), f"table2_{solver}", body)
