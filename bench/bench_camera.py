@@ -52,6 +52,7 @@ import numpy as np
 from controllers.guidance import SplinePath
 from sensors.camera import CameraParams, OverheadCamera, _View
 from twin.physics.sim import Twin
+from twin.run.instruments import camera_params
 from twin.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -265,14 +266,7 @@ def main() -> None:
 
     tw = Twin(load_scenario(args.scenario))
     tw.reset(0)
-    sc = tw.scenario.sensors.camera
-    base = CameraParams(
-        width=sc.width,
-        height=sc.height,
-        image_noise_std=sc.image_noise_std,
-        blur_sigma_px=sc.blur_sigma_px,
-        roi_px=sc.roi_px,
-    )
+    base = camera_params(tw.scenario)  # the scenario's camera, as a run builds it
     cams: dict[str, OverheadCamera] = {}
     old = _baseline(args.baseline)
     if old is not None:  # the camera of that revision, with the same settings

@@ -34,21 +34,11 @@ def _study_file(directory: Path, name: str, body: str) -> Path:
     return path
 
 
-def _run_study(study: Path, out: Path, workers: int, seeds: int | None = None) -> tuple[float, list[dict]]:
-    """Run ``twin study``; its wall time (s) and results.csv rows."""
+def run_study(study: Path, out: Path, flags: list[str], seeds: int | None = None) -> tuple[float, list[dict]]:
+    """Run ``twin study STUDY --out OUT FLAGS [--seeds N]``; its wall time (s) and results.csv rows."""
     from twin.study import read_results
 
-    cmd = [
-        sys.executable,
-        "-m",
-        "twin.cli",
-        "study",
-        str(study),
-        "--out",
-        str(out),
-        "--workers",
-        str(workers),
-    ]
+    cmd = [sys.executable, "-m", "twin.cli", "study", str(study), "--out", str(out), *flags]
     if seeds is not None:
         cmd += ["--seeds", str(seeds)]
     t0 = time.perf_counter()
@@ -56,8 +46,13 @@ def _run_study(study: Path, out: Path, workers: int, seeds: int | None = None) -
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         print(proc.stderr[-2000:])
-        raise SystemExit(f"{study.name} failed (exit {proc.returncode})")
+        raise SystemExit(f"{study.name} {' '.join(flags)} failed (exit {proc.returncode})")
     return wall, read_results(out / "results.csv")
+
+
+def _run_study(study: Path, out: Path, workers: int, seeds: int | None = None) -> tuple[float, list[dict]]:
+    """``run_study`` on ``workers`` local workers."""
+    return run_study(study, out, ["--workers", str(workers)], seeds)
 
 
 def table2(solvers: list[str], seeds: int, workers: int = 2) -> None:

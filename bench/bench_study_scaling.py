@@ -18,11 +18,10 @@ at most 3 minutes on this machine).
 from __future__ import annotations
 
 import argparse
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
+
+from bench_loop import run_study  # the same twin study runner (this script's directory is on sys.path)
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -37,22 +36,6 @@ def _study(directory: Path, solver: str) -> Path:
     path = directory / "table2_scaling.toml"
     path.write_text(text, encoding="utf-8")
     return path
-
-
-def _run(study: Path, out: Path, flags: list[str], seeds: int | None) -> tuple[float, list[dict]]:
-    """``twin study`` with ``flags``: its wall time (s) and results.csv rows."""
-    from twin.study import read_results
-
-    cmd = [sys.executable, "-m", "twin.cli", "study", str(study), "--out", str(out), *flags]
-    if seeds is not None:
-        cmd += ["--seeds", str(seeds)]
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        print(proc.stderr[-2000:])
-        raise SystemExit(f"twin study {' '.join(flags)} failed (exit {proc.returncode})")
-    return wall, read_results(out / "results.csv")
 
 
 def _method_figures(rows: list[dict]) -> list[dict]:
@@ -75,12 +58,14 @@ def main() -> None:
         modes.append(("Ray, 2 workers", ["--ray", "--workers", "2"]))
     with tempfile.TemporaryDirectory(prefix="bench-scaling-") as tmp:
         study = _study(Path(tmp), args.solver)
-        _run(study, Path(tmp) / "warm", ["--workers", "1"], 1)  # the solver's compile, once
+        run_study(study, Path(tmp) / "warm", ["--workers", "1"], 1)  # the solver's compile, once
         results = {}
         print("| how | runs | wall (s) | runs per minute |")
         print("|---|---|---|---|")
         for name, flags in modes:
-            wall, rows = _run(study, Path(tmp) / name.replace(" ", "_").replace(",", ""), flags, args.seeds)
+            wall, rows = run_study(
+                study, Path(tmp) / name.replace(" ", "_").replace(",", ""), flags, args.seeds
+            )
             results[name] = (wall, rows)
             print(f"| {name} | {len(rows)} | {wall:.1f} | {60.0 * len(rows) / wall:.1f} |", flush=True)
         rate = {k: len(rows) / wall for k, (wall, rows) in results.items()}
@@ -92,7 +77,7 @@ def main() -> None:
         same = all(_method_figures(rows) == first for _, rows in results.values())
         print(f"results equal across the three: {'yes' if same else 'NO'}")
         if args.table2:
-            wall, rows = _run(study, Path(tmp) / "table2", ["--workers", "2"], None)
+            wall, rows = run_study(study, Path(tmp) / "table2", ["--workers", "2"], None)
             print(f"\nTable 2, {len(rows)} runs on 2 workers: {wall:.0f} s (target at most 180 s)")
 
 

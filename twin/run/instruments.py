@@ -38,6 +38,19 @@ Detection = tuple[float, float, float]  # world x (m), y (m), time stamp (s)
 BelievedPose = Callable[[float], tuple[np.ndarray, np.ndarray] | None]
 
 
+def camera_params(sc: Scenario) -> CameraParams:
+    """The rendered camera's settings of a scenario (``[sensors.camera]``)."""
+    cfg = sc.sensors.camera
+    return CameraParams(
+        width=cfg.width,
+        height=cfg.height,
+        latency_s=cfg.delay_s,
+        image_noise_std=cfg.image_noise_std,
+        blur_sigma_px=cfg.blur_sigma_px,
+        roi_px=cfg.roi_px,
+    )
+
+
 class PoseSensing:
     """The overhead camera: frames on its clock, delivered after its latency."""
 
@@ -52,15 +65,7 @@ class PoseSensing:
                 cfg.noise_std, rng, pose_fn=tw.truth, latency_s=cfg.delay_s
             )
         else:
-            params = CameraParams(
-                width=cfg.width,
-                height=cfg.height,
-                latency_s=cfg.delay_s,
-                image_noise_std=cfg.image_noise_std,
-                blur_sigma_px=cfg.blur_sigma_px,
-                roi_px=cfg.roi_px,
-            )
-            self.camera = OverheadCamera(tw.model, tw.data, params, rng)
+            self.camera = OverheadCamera(tw.model, tw.data, camera_params(sc), rng)
         self.last_pose = np.full(3, np.nan)  # the last measured pose (for the time series)
         self._truth_at: dict[float, np.ndarray] = {}
         self._errors: list[np.ndarray] = []
