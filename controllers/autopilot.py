@@ -105,7 +105,8 @@ class NmpcPool:
 
     An NMPC holds no state of a run but its warm start, which the planner resets when it takes
     one, so a run with a kept NMPC is the run with a new one, bit for bit
-    (tests/test_study.py). One run at a time may use a pool: two planners would share a solver.
+    (tests/test_closed_loop.py). One run at a time may use a pool: two planners would share a
+    solver. Study workers (twin.study.runner.run_job) keep one.
     """
 
     def __init__(self, max_kept: int = 8) -> None:

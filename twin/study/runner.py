@@ -48,6 +48,21 @@ LOCK_NAME = ".twin.lock"  # in an output directory: held (flock) by the command 
 RECORDING_TASKS_PER_WORKER = 20  # recorded runs a local worker process does before it is renewed
 
 
+_NMPC_POOL: Any = None  # this worker process's kept NMPCs (controllers.autopilot.NmpcPool)
+
+
+def _nmpc_pool() -> Any:
+    """The worker's NmpcPool, made on first use: a worker builds IPOPT's problem or loads the
+    generated solver once per configuration, not once per run (the runs are the same, bit for
+    bit: tests/test_closed_loop.py)."""
+    global _NMPC_POOL
+    if _NMPC_POOL is None:
+        from controllers.autopilot import NmpcPool
+
+        _NMPC_POOL = NmpcPool()
+    return _NMPC_POOL
+
+
 def run_job(job: Job) -> dict:
     """Run one job and return its outputs (nothing is written here: the driver writes them, so
     the same function serves a local pool and a Ray cluster without a shared file system).
@@ -76,7 +91,7 @@ def run_job(job: Job) -> dict:
                 overrides=dict(job.overrides),
             )
         try:
-            result = ClosedLoop(sc, seed=job.seed).run(None, recorder)
+            result = ClosedLoop(sc, seed=job.seed, make_nmpc=_nmpc_pool()).run(None, recorder)
             if recorder is not None:
                 recorder.close(result.summary)
                 recorder = None
