@@ -34,6 +34,7 @@ written to ``--out``/scaling_<axis>.png (stacked bars of the parts).
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import time
 from collections.abc import Callable
@@ -47,7 +48,7 @@ from controllers.autopilot import PATH_EXTENSION_M
 from controllers.guidance import SplinePath
 from twin.run.config import obstacle_slots
 from twin.run.loop import ClosedLoop
-from twin.scenario import Scenario, scenario_from_text, toml_loads
+from twin.scenario import Scenario, scenario_from_dict, toml_loads
 
 ROOT = Path(__file__).resolve().parent.parent
 SEED = 101  # no test uses it
@@ -75,10 +76,10 @@ EXTRA_SPEED_MPS = 0.02
 
 @dataclass(frozen=True)
 class Setting:
-    """One point of an axis: the scenario text and the overrides that make it."""
+    """One point of an axis: the parsed scenario and the overrides that make it."""
 
     label: str
-    text: str
+    raw: dict
     overrides: dict[str, str]
     default: bool = False
 
@@ -122,27 +123,6 @@ class Measured:
     def cpu_ms_per_s(self) -> float:
         """CPU milliseconds (all threads) per simulated second."""
         return self.cpu_s / self.sim_s * 1000.0
-
-
-def _toml_value(v: object) -> str:
-    """A value of a parsed ``[[obstacles]]`` table back as TOML (strings, numbers, arrays)."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, float) and math.isinf(v):
-        return "inf" if v > 0 else "-inf"
-    if isinstance(v, int | float):
-        return repr(v)
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"no TOML for {v!r}")
-
-
-def _obstacle_tables(obstacles: list[dict]) -> str:
-    return "".join(
-        "\n[[obstacles]]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in ob.items()) for ob in obstacles
-    )
 
 
 def _extra_obstacles(raw: dict, count: int) -> list[dict]:
@@ -192,27 +172,20 @@ def _extra_obstacles(raw: dict, count: int) -> list[dict]:
     return out
 
 
-def with_obstacles(text: str, src: str, n: int) -> str:
-    """The scenario's text with ``n`` obstacles: its own first (nearest the start first), then
+def with_obstacles(raw: dict, n: int) -> dict:
+    """The parsed scenario with ``n`` obstacles: its own first (nearest the start first), then
     added ones.
 
     Raises:
-        ValueError: the scenario's ``[[obstacles]]`` tables are not the end of its file (they are
-            cut off there and written anew), or the pool has no room for the added ones.
+        ValueError: the pool has no room for the added ones.
     """
-    raw = toml_loads(text, src)
     start = np.array(raw.get("vehicle", {}).get("initial_state", [0.0] * 6)[:2], dtype=float)
     # Nearest the start first: with fewer obstacles than the scenario's, the ones kept are those
     # the vehicle meets first, so every setting has the same encounter in a short run.
     own = sorted(
         raw.get("obstacles", []), key=lambda o: float(np.linalg.norm(np.array(o["position_m"]) - start))
     )
-    head = text.split("\n[[obstacles]]", 1)[0]
-    rest = {k: v for k, v in raw.items() if k != "obstacles"}
-    if toml_loads(head, src) != rest:
-        raise ValueError(f"{src}: its [[obstacles]] tables must come last in the file")
-    obstacles = own[:n] + _extra_obstacles(raw, max(0, n - len(own)))
-    return head.rstrip("\n") + "\n" + _obstacle_tables(obstacles)
+    return {**raw, "obstacles": own[:n] + _extra_obstacles(raw, max(0, n - len(own)))}
 
 
 def _solve_detail(sc: Scenario, summary: dict) -> str:
@@ -231,17 +204,17 @@ def _camera_detail(sc: Scenario, summary: dict) -> str:
 
 def axes(path: Path) -> dict[str, Axis]:
     """The four axes for the scenario at ``path``."""
-    text, src = path.read_text(encoding="utf-8"), str(path)
-    own = len(toml_loads(text, src).get("obstacles", []))
+    raw = toml_loads(path.read_text(encoding="utf-8"), str(path))
+    own = len(raw.get("obstacles", []))
     ideal = {**IDEAL_CAMERA, **IDEAL_SONAR}
-    base_np = toml_loads(text, src).get("controller", {}).get("np", 25)
+    base_np = raw.get("controller", {}).get("np", 25)
     return {
         "obstacles": Axis(
             "obstacles",
             "Number of obstacles (ideal sensors)",
             "obstacles (each one NMPC obstacle slot)",
             tuple(
-                Setting(f"{n}", with_obstacles(text, src, n), ideal, default=n == own)
+                Setting(f"{n}", with_obstacles(raw, n), ideal, default=n == own)
                 for n in sorted({1, own, 3, 5, 10})
             ),
             ("median solve ms", _solve_detail),
@@ -251,7 +224,7 @@ def axes(path: Path) -> dict[str, Axis]:
             "NMPC horizon Np (ideal sensors)",
             "prediction horizon Np (stages of Ts = 0.2 s)",
             tuple(
-                Setting(f"Np = {n}", text, {**ideal, "controller.np": str(n)}, default=n == base_np)
+                Setting(f"Np = {n}", raw, {**ideal, "controller.np": str(n)}, default=n == base_np)
                 for n in (10, 25, 50)
             ),
             ("median solve ms", _solve_detail),
@@ -263,7 +236,7 @@ def axes(path: Path) -> dict[str, Axis]:
             tuple(
                 Setting(
                     f"{h} x {v}",
-                    text,
+                    raw,
                     {
                         **IDEAL_CAMERA,
                         "sensors.sonar.mode": '"scanning"',
@@ -283,7 +256,7 @@ def axes(path: Path) -> dict[str, Axis]:
             tuple(
                 Setting(
                     f"{w} x {h}",
-                    text,
+                    raw,
                     {
                         **IDEAL_SONAR,
                         "sensors.camera.mode": '"rendered"',
@@ -303,7 +276,7 @@ def axes(path: Path) -> dict[str, Axis]:
 def _scenario(s: Setting, src: str, seconds: float) -> Scenario:
     # A 1 nm goal tolerance: the goal is never reached, so every run covers the same time.
     ov = {**SOLVER, **s.overrides, "scenario.duration_s": repr(seconds), "path.goal_tolerance_m": "1e-9"}
-    return scenario_from_text(s.text, src, ov)
+    return scenario_from_dict(copy.deepcopy(s.raw), src, ov)  # a copy: overrides go into it
 
 
 def _timed(s: Setting, src: str, seconds: float, detail: Callable[[Scenario, dict], str]) -> Measured:

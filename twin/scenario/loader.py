@@ -64,8 +64,13 @@ def _check_key(src: str, dotted: str, value: Any, cls: Any) -> None:
         raise unknown(src, dotted, parse_value(value), fields)
 
 
-def scenario_from_dict(raw: dict, src: str = "<memory>") -> Scenario:
-    """Validate a parsed TOML document into a :class:`Scenario`."""
+def scenario_from_dict(raw: dict, src: str = "<memory>", overrides: dict[str, Any] | None = None) -> Scenario:
+    """Validate a parsed TOML document into a :class:`Scenario`, with overrides as
+    :func:`load_scenario` takes them (applied to ``raw`` itself: pass a copy to keep it)."""
+    if overrides:
+        _require_name(raw, src)  # overrides change a scenario, they do not make one
+        for key, value in overrides.items():
+            _apply_override(raw, key, value, f"{src} (override)")
     for k in raw:
         if k not in SECTIONS and k != "obstacles":
             raise unknown(src, k, raw[k], [*SECTIONS, "obstacles"], "section")
@@ -106,9 +111,7 @@ def scenario_from_text(text: str, src: str = "<memory>", overrides: dict[str, An
     src = one_line(src)
     raw = toml_loads(text, src)
     _require_name(raw, src)
-    for key, value in (overrides or {}).items():
-        _apply_override(raw, key, value, f"{src} (override)")
-    return scenario_from_dict(raw, src)
+    return scenario_from_dict(raw, src, overrides)
 
 
 def _require_name(raw: dict, src: str) -> None:
