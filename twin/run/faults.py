@@ -26,7 +26,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from controllers.autopilot import AutopilotConfig, NmpcFactory
+from controllers.autopilot import AutopilotConfig, NmpcFactory, default_nmpc
 from controllers.nmpc import Nmpc, NmpcResult
 from twin.rng import component_rng
 from twin.scenario import FaultsConfig, Window
@@ -457,7 +457,6 @@ def faulty_nmpc(
         return base
 
     def make(config: AutopilotConfig) -> FaultyNmpc:
-        nmpc = base(config) if base is not None else Nmpc(config.nmpc, config.model, config.fins)
-        return FaultyNmpc(nmpc, injector, clock)
+        return FaultyNmpc((base or default_nmpc)(config), injector, clock)
 
     return make
