@@ -564,13 +564,10 @@ class OverheadCamera:
         own image; on the hull row 0 lies toward the bow and column 0 to port (ubvms.xml), so
         top-left is the bow-port corner.
         """
-        # pixel_rays' arithmetic, then the rest on four points in Python floats: the same IEEE
-        # operations in the same order as NumPy's elementwise ones (and its sums over four rows),
-        # so the same bits (tests/test_camera.py), without twenty NumPy calls on 4 x 2 arrays:
-        # 0.09 ms a frame instead of 0.2.
-        f, (c0, r0) = self.focal_px, self.principal_px.tolist()
-        d_cv = np.array([((u - c0) / f, (v - r0) / f, 1.0) for u, v in corners.tolist()])
-        rays = (d_cv @ self._r_world_cv.T).tolist()  # the same product as pixel_rays'
+        # The rays, then the rest on four points in Python floats: the same IEEE operations in
+        # the same order as NumPy's elementwise ones (and its sums over four rows), so the same
+        # bits (tests/test_camera.py), without a dozen NumPy calls on 4 x 2 arrays.
+        rays = self.pixel_rays(corners).tolist()
         ex, ey, ez = self._cam_pos.tolist()
         h = self.plane_z - ez
         p = [(ex + (h / rz) * rx, ey + (h / rz) * ry) for rx, ry, rz in rays]  # world corners
