@@ -25,16 +25,14 @@ import time
 from pathlib import Path
 
 import mujoco
+from bench_sensors import IDEAL, REALISTIC  # the same two sensor sets (this directory is on sys.path)
 
 from twin import load_scenario
 from twin.physics.sim import Twin
 from twin.run.loop import ClosedLoop
 
 ROOT = Path(__file__).resolve().parent.parent
-SENSORS = {
-    "ideal": {"sensors.camera.mode": '"ideal"', "sensors.sonar.mode": '"ideal"'},
-    "realistic": {"sensors.camera.mode": '"rendered"', "sensors.sonar.mode": '"scanning"'},
-}
+SENSORS = {"ideal": IDEAL, "realistic": REALISTIC}
 TARGET = {"ideal": 1.5, "realistic": 1.3}
 
 

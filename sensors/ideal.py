@@ -36,7 +36,7 @@ class IdealPoseCamera:
         self.noise_std = np.asarray(noise_std, dtype=float)
         self._rng = rng
         # Standard normals drawn a block at a time: the generator's stream is the same numbers
-        # in the same order as three per frame (tests/test_sensors.py), at a fraction of the
+        # in the same order as three per frame (tests/test_ideal_sensors.py), at a fraction of the
         # per-call cost of 50 small draws a simulated second.
         self._block = np.empty((0, 3))
         self._next = 0
