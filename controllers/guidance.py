@@ -37,6 +37,11 @@ def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
     return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
 
 
+def _wrap1(angle: float) -> float:
+    """``_wrap`` of one angle (rad) in Python floats: the same operations, the same bits."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
 class SplinePath:
     """A natural cubic spline through waypoints, parameterised by arc length, with a straight tail.
 
@@ -150,7 +155,7 @@ class SplinePath:
         """
         # np.minimum / np.maximum: np.clip's bits at a fraction of its call cost.
         s = np.minimum(np.maximum(np.asarray(s, dtype=float), 0.0), self._s_max)
-        if s.size and s[-1] <= self.length and s[0] <= self.length and np.all(s <= self.length):
+        if np.all(s <= self.length):
             return self._eval_on_path(s)  # the common case: no extension, no masks
         on_path = s <= self.length
         x = np.empty_like(s)
@@ -182,7 +187,7 @@ class SplinePath:
             (x, y, psi_ref): position (m) and tangent angle (rad, wrapped to [-pi, pi)).
         """
         x, y, psi = self._eval1(s)
-        return x, y, float(_wrap(psi))
+        return x, y, _wrap1(psi)
 
     def _eval1(self, s: float) -> tuple[float, float, float]:
         """``_eval`` at one arc length (m), in Python floats: the same operations in the same
@@ -200,8 +205,7 @@ class SplinePath:
         t = pc.interp_t(s)
         x, y, dx, dy = pc.value1(t)
         psi_table = pc.interp_psi(s)
-        a = math.atan2(dy, dx) - psi_table
-        return x, y, psi_table + ((a + math.pi) % (2.0 * math.pi) - math.pi)
+        return x, y, psi_table + _wrap1(math.atan2(dy, dx) - psi_table)
 
     def closest(
         self, x: float, y: float, s_hint: float | None = None, window_m: float = 2.0
