@@ -217,7 +217,6 @@ class ObstacleSensing:
         Returns:
             (ping, believed pose) for every ping placed, and each finished scan's detections.
         """
-        assert isinstance(self.sonar, ScanningSonar)
         t0 = time.perf_counter()
         try:
             return self._pings_due(t, believed_pose)
