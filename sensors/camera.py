@@ -59,9 +59,11 @@ in which the marker is not found is delivered as a miss (pose None): the ESO coa
 
 from __future__ import annotations
 
+import atexit
 import copy
+import hashlib
 import math
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 
 import cv2
@@ -207,11 +209,8 @@ class _View:
         self._gl.make_current()
         self._con = mujoco.MjrContext(vis, mujoco.mjtFontScale.mjFONTSCALE_100)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
-        self.scene = mujoco.MjvScene(model, maxgeom=model.ngeom + 100)
-        flags = self.scene.flags
-        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-        flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
+        self.key: tuple = ()  # what the render context was made for (_ViewPool)
+        self.bind(model)
         self._option = mujoco.MjvOption()  # geom groups 0-2: pool, floor, vehicle visuals
         self._option.sitegroup[:] = 0  # sites are the modeller's markers, not surfaces
         self._camera = mujoco.MjvCamera()
@@ -223,6 +222,16 @@ class _View:
         self.grey_buf = np.empty((height, width), dtype=np.uint8)
         # The sensor model's buffers (OverheadCamera._degrade), allocated on first use.
         self._bufs: dict[str, np.ndarray] = {}
+
+    def bind(self, model: mujoco.MjModel) -> None:
+        """Draw ``model`` from now on (a new scene): the render context stays, so ``model`` must
+        have the visual assets and settings it was made from (``_ViewPool`` checks that)."""
+        self._model = model
+        self.scene = mujoco.MjvScene(model, maxgeom=model.ngeom + 100)
+        flags = self.scene.flags
+        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
 
     def _buf(self, name: str, dtype: type) -> np.ndarray:
         b = self._bufs.get(name)
@@ -289,6 +298,99 @@ class _View:
 
     def __del__(self) -> None:
         self.close()
+
+
+# What a MuJoCo render context is made from: the model's textures, materials, meshes, height
+# fields, skins and flexes, its planes (their grid lines are display lists) and its visual
+# settings. Two models equal in all of these are drawn by the same context to the same pixels.
+_VISUAL_PREFIXES = ("tex_", "mat_", "mesh_", "hfield_", "skin_", "flex_")
+_VISUAL_GEOM = ("geom_type", "geom_size", "geom_dataid", "geom_matid")
+
+
+def _struct_values(obj: object) -> list:
+    return [(n, repr(getattr(obj, n))) for n in sorted(dir(obj)) if not n.startswith("_")]
+
+
+def visual_digest(model: mujoco.MjModel) -> str:
+    """A digest of everything a render context takes from ``model`` (and more: every texture,
+    material, mesh, height-field, skin and flex array, the geoms' types, sizes and assets, and
+    the visual settings), so that a context made for one model draws another with the same
+    digest exactly as its own would."""
+    h = hashlib.blake2b(digest_size=16)
+    for name in sorted(n for n in dir(model) if n.startswith(_VISUAL_PREFIXES)) + list(_VISUAL_GEOM):
+        value = getattr(model, name)
+        if isinstance(value, np.ndarray):
+            h.update(f"{name}{value.dtype}{value.shape}".encode())
+            h.update(np.ascontiguousarray(value).tobytes())
+    vis = model.vis
+    for part in ("global_", "quality", "headlight", "map", "scale", "rgba"):
+        h.update(repr(_struct_values(getattr(vis, part))).encode())
+    return h.hexdigest()
+
+
+class _ViewPool:
+    """The render views a process keeps between cameras. Making a render context costs about
+    0.9 s on the CPU renderer (its textures, 5 MB here, and display lists; measured on this
+    project's 2-core machine), about a fifth of a rendered run; a study's runs of one scenario
+    differ only in their seed, so a worker's next camera takes the last one's views instead.
+
+    A view is kept for the exact context it holds (``visual_digest`` of the model, camera, size,
+    tessellation, box subdivision) and taken only by a camera that would make the same one; the
+    ``keep`` views last given back are kept, older ones freed. A kept view draws the same pixels
+    as a new one (tests/test_camera.py)."""
+
+    def __init__(self, keep: int = 4) -> None:
+        self.keep = keep
+        self._free: OrderedDict[int, _View] = OrderedDict()  # id(view) -> view, oldest first
+        self.made = 0  # views made (render contexts created)
+        self.reused = 0  # views taken from the kept ones
+
+    def take(
+        self,
+        model: mujoco.MjModel,
+        digest: str,
+        cam_id: int,
+        width: int,
+        height: int,
+        tessellation: tuple[int, int],
+        box_quads: int,
+    ) -> _View:
+        """A view of ``model`` for these settings: a kept one if there is one, else a new one."""
+        key = (digest, cam_id, width, height, tuple(tessellation), box_quads)
+        for vid, view in reversed(self._free.items()):
+            if view.key == key:
+                del self._free[vid]
+                view.bind(model)
+                self.reused += 1
+                return view
+        view = _View(model, cam_id, width, height, tessellation, box_quads)
+        view.key = key
+        self.made += 1
+        return view
+
+    def give(self, view: _View) -> None:
+        """Keep ``view`` for a later camera (freeing the oldest beyond ``keep``)."""
+        if view._con is None or id(view) in self._free:
+            return
+        view._model = view.scene = None  # the model it drew is not kept alive by the pool
+        self._free[id(view)] = view
+        while len(self._free) > self.keep:
+            self._free.popitem(last=False)[1].close()
+
+    def clear(self) -> None:
+        """Free every kept view's GL and render contexts."""
+        while self._free:
+            self._free.popitem(last=False)[1].close()
+
+
+_VIEWS = _ViewPool()
+atexit.register(_VIEWS.clear)  # before the GL library's own exit handlers (registered earlier)
+
+
+def free_kept_render_contexts() -> None:
+    """Free the render contexts this process keeps between cameras (a later camera makes new
+    ones)."""
+    _VIEWS.clear()
 
 
 def _paint_convex(img: np.ndarray, corners: np.ndarray, value: int) -> None:
@@ -386,8 +488,14 @@ class OverheadCamera:
         roi = min(max(params.roi_px, need), w, h) if params.roi_px > 0 else 0
         self._roi_side = roi
         self.tessellation = camera_tessellation(model, now, cam_id, self.focal_px, params.outline_tol_px)
-        self._full = _View(model, cam_id, w, h, self.tessellation, params.box_quads)
-        self._roi = _View(model, cam_id, roi, roi, self.tessellation, params.box_quads) if roi > 0 else None
+        # The views (GL and render contexts) come from the process's kept ones where they fit.
+        digest = visual_digest(model)
+        self._full = _VIEWS.take(model, digest, cam_id, w, h, self.tessellation, params.box_quads)
+        self._roi = (
+            _VIEWS.take(model, digest, cam_id, roi, roi, self.tessellation, params.box_quads)
+            if roi > 0
+            else None
+        )
         self._full_detector = self._make_detector(max(w, h))
         self._roi_detector = self._make_detector(roi) if roi > 0 else None
         self._last_px: np.ndarray | None = None  # last marker centre (px), where the ROI goes
@@ -599,7 +707,9 @@ class OverheadCamera:
         return out
 
     def close(self) -> None:
-        """Free the views' GL and render contexts."""
-        self._full.close()
-        if self._roi is not None:
-            self._roi.close()
+        """Give the views back to the process's kept ones (the next camera of this model's
+        visuals takes them; ``free_kept_render_contexts`` frees them). Idempotent."""
+        for view in (self._full, self._roi):
+            if view is not None:
+                _VIEWS.give(view)
+        self._full = self._roi = None

@@ -22,8 +22,10 @@ from sensors.camera import (
     CameraParams,
     OverheadCamera,
     camera_tessellation,
+    free_kept_render_contexts,
     marker_pattern,
     overhead_scene,
+    visual_digest,
 )
 from twin.physics.sim import Twin
 from twin.scenario import load_scenario
@@ -267,6 +269,53 @@ def test_detector_limits_keep_opencvs_corners() -> None:
     finally:
         cam.close()
     assert found >= 10
+
+
+def _shots(tw: Twin) -> tuple[list[np.ndarray], list]:
+    """Full frames, tracking windows and measured poses of one camera at three poses."""
+    cam = OverheadCamera(tw.model, tw.data, CameraParams(), np.random.default_rng(7))
+    try:
+        images, poses = [], []
+        for x, y, psi in ((2.0, 1.0, 0.7), (2.05, 1.02, 0.72), (9.0, 8.0, -2.5)):
+            _place(tw, x, y, psi)
+            images.append(cam.render_full())
+            images.append(cam.render((517, 611, cam._roi_side, cam._roi_side)))
+            poses.append(cam.measure_now())
+    finally:
+        cam.close()
+    return images, poses
+
+
+def test_kept_render_contexts_draw_what_new_ones_draw() -> None:
+    """A camera takes the render contexts the last camera of the same visuals gave back (another
+    seed's world: another model), and draws and measures with them exactly what new contexts
+    give; a world whose visuals differ (another pool) makes its own."""
+    from sensors import camera
+
+    free_kept_render_contexts()
+    made = camera._VIEWS.made
+    first = _twin("paper_curve_1obs")
+    new_images, new_poses = _shots(first)
+    assert camera._VIEWS.made == made + 2  # the full frame's and the tracking window's
+    second = _twin("paper_curve_1obs")
+    second.reset(1)  # another seed: the native plugins' draws, a new model
+    assert second.model is not first.model
+    assert visual_digest(second.model) == visual_digest(first.model)
+    reused = camera._VIEWS.reused
+    kept_images, kept_poses = _shots(second)
+    assert camera._VIEWS.made == made + 2 and camera._VIEWS.reused == reused + 2
+    assert all(np.array_equal(a, b) for a, b in zip(new_images, kept_images, strict=True))
+    assert all(p is not None for p in new_poses)
+    assert all(np.array_equal(a, b) for a, b in zip(new_poses, kept_poses, strict=True))
+    assert new_images[0].std() > 5.0  # real frames, not blanks
+    other = _twin("pool_line")  # an 8 x 4 m pool: another floor, another context
+    assert visual_digest(other.model) != visual_digest(first.model)
+    _shots(other)
+    assert camera._VIEWS.made == made + 4
+    changed = copy.copy(first.model)
+    changed.tex_data[0] ^= 1  # one texel's bit: a context made for the old texture would lie
+    assert visual_digest(changed) != visual_digest(first.model)
+    free_kept_render_contexts()
 
 
 def test_tracking_uses_the_roi_and_recovers_from_a_jump() -> None:

@@ -212,6 +212,29 @@ def test_any_object_with_the_four_methods_can_be_the_controller() -> None:
     assert s["timing"]["solver_s"] == 0.0  # no NMPC of the twin's ran: its time is the user's
 
 
+def test_kept_render_contexts_give_a_new_ones_run() -> None:
+    """A rendered run whose camera takes the contexts the last run's gave back (what a study
+    worker's second run does) is, to the bit, the run with new contexts."""
+    from sensors import camera
+
+    ov = {"scenario.duration_s": "8", "sensors.camera.mode": '"rendered"', "sensors.sonar.mode": '"ideal"'}
+    sc = load_scenario(ROOT / "scenarios" / "paper_curve_1obs.toml", ov)
+    camera.free_kept_render_contexts()
+    ClosedLoop(sc, seed=3).run()
+    reused = camera._VIEWS.reused
+    kept = ClosedLoop(sc, seed=4).run()
+    assert camera._VIEWS.reused == reused + 2
+    camera.free_kept_render_contexts()
+    new = ClosedLoop(sc, seed=4).run()
+    assert kept.summary["sensors"]["camera"]["frames"] == 81  # 10 Hz for 8 s, t = 0 included
+    assert {k: v for k, v in kept.summary.items() if k not in WALL_KEYS} == {
+        k: v for k, v in new.summary.items() if k not in WALL_KEYS
+    }
+    skip = kept.columns.index("nmpc_ms")
+    keep_cols = [i for i in range(len(kept.columns)) if i != skip]
+    np.testing.assert_array_equal(kept.rows[:, keep_cols], new.rows[:, keep_cols])
+
+
 @pytest.mark.parametrize("solver", ["ipopt", "sqp_codegen"])
 def test_a_kept_nmpc_gives_a_new_ones_run(solver: str) -> None:
     """NmpcPool (what a study worker uses): the second run with a kept NMPC is, to the bit, the
