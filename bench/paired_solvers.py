@@ -1,10 +1,13 @@
 """Two solvers' closed loops, paired by seed: is there a difference?
 
     python bench/paired_solvers.py RESULTS.csv [--a ipopt] [--b sqp_codegen]
+    python bench/paired_solvers.py A_RESULTS.csv --against B_RESULTS.csv [--a ipopt] [--b sqp_codegen]
 
 Reads a study's results.csv with a ``controller.solver`` column (e.g.
 scenarios/studies/solver_default.toml's) and pairs the runs of solvers A and B by scenario and
-seed. Per scenario and over all of them it prints:
+seed. With ``--against``, the two files are one study measured twice, with solver A and with
+solver B: its runs are paired by run id (scenario, cell and seed) and grouped by scenario and
+cell. Per group and over all of them it prints:
 
 * success: the runs each solver succeeds in, and the discordant pairs (A only, B only) with
   McNemar's exact two-sided p-value (a binomial test on the discordant pairs);
@@ -12,7 +15,8 @@ seed. Per scenario and over all of them it prints:
   its 95 % interval (Student's t on the paired differences), over the pairs where both runs
   have the figure.
 
-"No difference" here means every interval contains 0 and no McNemar p-value is below 0.05.
+"No difference" here means every interval contains 0 (or lies within 1e-6 m of it: rounding) and
+no McNemar p-value is below 0.05.
 """
 
 from __future__ import annotations
@@ -24,6 +28,9 @@ from pathlib import Path
 
 from scipy import stats
 
+# Paired differences within a micrometre are the two solvers' optima agreeing to rounding (the
+# generated SQP gives IPOPT's optimum to about 1e-7): an interval inside it is no difference.
+ROUNDING_M = 1e-6
 FIGURES = (("clearance_m", "clearance (m)"), ("cross_track_m.mean", "cross-track mean (m)"))
 
 
@@ -89,13 +96,30 @@ def compare(rows: list[dict], a: str, b: str) -> dict[str, dict]:
     return out
 
 
+def pair_files(rows_a: list[dict], rows_b: list[dict], a: str, b: str) -> list[dict]:
+    """Two measurements of one study as one set of rows with a ``controller.solver`` column: the
+    runs in both, the scenario column naming the cell (the run id without its seed)."""
+    ids = {r["run_id"] for r in rows_a} & {r["run_id"] for r in rows_b}
+    out = []
+    for rows, solver in ((rows_a, a), (rows_b, b)):
+        for r in rows:
+            if r["run_id"] in ids:
+                cell = r["run_id"].rsplit(".seed", 1)[0]
+                out.append({**r, "scenario": cell, "controller.solver": solver})
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("results", type=Path)
+    parser.add_argument("--against", type=Path, help="the same study's results.csv with solver B")
     parser.add_argument("--a", default="ipopt", help="the reference solver")
     parser.add_argument("--b", default="sqp_codegen", help="the solver compared with it")
     args = parser.parse_args()
-    table = compare(_read(args.results), args.a, args.b)
+    rows = _read(args.results)
+    if args.against is not None:
+        rows = pair_files(rows, _read(args.against), args.a, args.b)
+    table = compare(rows, args.a, args.b)
     print(f"| scenario | pairs | success {args.a} / {args.b} | discordant | McNemar p | ", end="")
     print(" | ".join(f"{label}: {args.b} - {args.a}, 95 % interval" for _, label in FIGURES) + " |")
     print("|---|---|---|---|---|" + "---|" * len(FIGURES))
@@ -105,7 +129,7 @@ def main() -> None:
         for key, _ in FIGURES:
             m, lo, hi = r[key]
             cells.append(f"{m:+.4f} [{lo:+.4f}, {hi:+.4f}]")
-            verdict &= not (lo > 0.0 or hi < 0.0)
+            verdict &= not (lo > ROUNDING_M or hi < -ROUNDING_M)
         verdict &= r["mcnemar_p"] >= 0.05
         sa, sb = r["success"]
         da, db = r["discordant"]
