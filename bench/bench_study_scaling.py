@@ -7,8 +7,10 @@ at its first ``--seeds`` seeds, with its pinned ``controller.solver`` set to ``-
 by ``twin study`` three times one after the other in this command: ``--workers 1``,
 ``--workers 2``, and ``--ray --workers 2`` (a local Ray started by the command). Each is a fresh
 output directory, so every run is done. Printed: wall time of the whole command, runs per
-minute, the speed-up from 1 to 2 workers (target at least 1.8) and Ray's runs per minute
-against the local pool's at 2 workers (target within 10 %). The results of the three must be
+minute, a run's own wall time (summary ``wall_s``) and the share of the workers' time spent in
+runs (the rest is start-up, hand-over and the tail), the speed-up from 1 to 2 workers (target
+at least 1.8) and Ray's runs per minute against the local pool's at 2 workers (target within
+10 %). The results of the three must be
 equal (the machine's timings aside): the command checks it.
 
 Then the full Table 2 (300 runs) on 2 workers, if ``--table2`` is given: its wall time (target
@@ -60,14 +62,22 @@ def main() -> None:
         study = _study(Path(tmp), args.solver)
         run_study(study, Path(tmp) / "warm", ["--workers", "1"], 1)  # the solver's compile, once
         results = {}
-        print("| how | runs | wall (s) | runs per minute |")
-        print("|---|---|---|---|")
+        print("| how | runs | wall (s) | runs per minute | a run's wall (s, mean) | workers busy |")
+        print("|---|---|---|---|---|---|")
         for name, flags in modes:
             wall, rows = run_study(
                 study, Path(tmp) / name.replace(" ", "_").replace(",", ""), flags, args.seeds
             )
             results[name] = (wall, rows)
-            print(f"| {name} | {len(rows)} | {wall:.1f} | {60.0 * len(rows) / wall:.1f} |", flush=True)
+            # Where a worker's time went: in runs (the rest is start-up, hand-over and the tail,
+            # when one worker has no run left to take).
+            run_wall = sum(float(r["wall_s"]) for r in rows)
+            workers = int(flags[flags.index("--workers") + 1])
+            print(
+                f"| {name} | {len(rows)} | {wall:.1f} | {60.0 * len(rows) / wall:.1f} | "
+                f"{run_wall / len(rows):.2f} | {100.0 * run_wall / (workers * wall):.0f} % |",
+                flush=True,
+            )
         rate = {k: len(rows) / wall for k, (wall, rows) in results.items()}
         print(f"\n2 workers / 1 worker: {rate['2 workers'] / rate['1 worker']:.2f}x (target at least 1.8)")
         if "Ray, 2 workers" in rate:
