@@ -61,6 +61,7 @@ bench: $(VENV)/.installed
 	$(BIN)/python bench/bench_env.py
 	$(BIN)/python bench/bench_limit.py
 	$(BIN)/python bench/bench_camera.py
+	$(BIN)/python bench/bench_camera.py --setup 5
 	$(BIN)/python bench/bench_timestep.py
 	$(BIN)/python bench/bench_scaling.py
 	$(BIN)/python bench/bench_study_scaling.py

@@ -2,6 +2,7 @@
 
     python bench/bench_camera.py [SCENARIO.toml] [--frames 300] [--baseline REV]
                                  [--variant FIELD=VALUE[,...]]... [--breakdown]
+    python bench/bench_camera.py [SCENARIO.toml] --setup ROUNDS
 
 One twin of the scenario; the vehicle is placed along the scenario's path at 0.2 m/s (10 frames
 a second: 2 cm a frame), weaving 0.15 m across it and yawing with the weave, the obstacles
@@ -29,6 +30,11 @@ before's poses to the bit. ``--breakdown`` first times one tracking window frame
 under variants of its scene (all geoms, floor only, empty, untextured floor, headlight only),
 split into ``mjr_render`` (the CPU renderer transforming and binning the triangles) and
 ``mjr_readPixels`` (waiting for their rasterisation).
+
+``--setup ROUNDS`` times a run's camera set-up instead: each round builds a new seed's world
+(a new model, as a study's next run does) and on it a camera with new render contexts (the kept
+ones freed first) and one that takes the contexts the last camera gave back, in turn (the order
+alternating); printed: the median seconds of each and their ratio.
 """
 
 from __future__ import annotations
@@ -50,7 +56,7 @@ import mujoco
 import numpy as np
 
 from controllers.guidance import SplinePath
-from sensors.camera import CameraParams, OverheadCamera, _View
+from sensors.camera import CameraParams, OverheadCamera, _View, free_kept_render_contexts
 from twin.physics.sim import Twin
 from twin.run.instruments import camera_params
 from twin.scenario import load_scenario
@@ -246,6 +252,28 @@ def _breakdown(tw: Twin, cam: OverheadCamera, rounds: int = 15, n: int = 20) -> 
     print()
 
 
+def _setup(scenario: str, rounds: int) -> None:
+    """A camera's set-up on a new seed's world, with new render contexts and with kept ones."""
+    sc = load_scenario(scenario)
+    params = camera_params(sc)
+    spent: dict[str, list[float]] = defaultdict(list)
+    for k in range(rounds):
+        for how in ("new", "kept") if k % 2 == 0 else ("kept", "new"):
+            tw = Twin(sc, seed=1000 + 2 * k + (how == "kept"))  # a new model, as a study's next run
+            if how == "new":
+                free_kept_render_contexts()
+            else:  # the contexts the last camera of these visuals gave back
+                OverheadCamera(tw.model, tw.data, params, np.random.default_rng(0)).close()
+            t0 = time.perf_counter()
+            cam = OverheadCamera(tw.model, tw.data, params, np.random.default_rng(0))
+            spent[how].append(time.perf_counter() - t0)
+            cam.close()
+    new, kept = (float(np.median(spent[h])) for h in ("new", "kept"))
+    print(f"{scenario}: a camera's set-up on a new seed's world, median of {rounds} rounds")
+    print(f"  new render contexts  {new:.3f} s")
+    print(f"  kept render contexts {kept:.3f} s  ({kept / new:.3f}x)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("scenario", nargs="?", default="scenarios/paper_curve_2obs.toml")
@@ -262,7 +290,11 @@ def main() -> None:
     parser.add_argument(
         "--baseline", default="HEAD", help="git revision whose sensors/camera.py is 'before' (default HEAD)"
     )
+    parser.add_argument("--setup", type=int, metavar="ROUNDS", help="time a run's camera set-up instead")
     args = parser.parse_args()
+    if args.setup:
+        _setup(args.scenario, args.setup)
+        return
 
     tw = Twin(load_scenario(args.scenario))
     tw.reset(0)
