@@ -84,16 +84,21 @@ def threads() -> int:
 def alive() -> dict[str, int]:
     """Objects of finished runs still in memory, counted among gc's tracked objects (nothing is
     collected): open GL contexts, the camera's views and cameras, renderers, worlds."""
+    from sensors import camera
     from sensors.camera import OverheadCamera, _View
     from twin.physics.sim import Twin
 
-    counts = {"gl_open": 0, "views": 0, "cameras": 0, "renderers": 0, "twins": 0}
+    # The views the process keeps for its next camera are counted apart ("kept", at most the
+    # pool's bound), with their GL contexts.
+    kept = {id(v) for v in camera._VIEWS._free.values()}
+    kept_gl = {id(v._gl) for v in camera._VIEWS._free.values()}
+    counts = {"gl_open": 0, "views": 0, "kept": len(kept), "cameras": 0, "renderers": 0, "twins": 0}
     for o in gc.get_objects():
         t = type(o)
         if t.__name__ == "GLContext" and t.__module__.startswith("mujoco"):
-            counts["gl_open"] += getattr(o, "_context", None) is not None
+            counts["gl_open"] += getattr(o, "_context", None) is not None and id(o) not in kept_gl
         elif t is _View:
-            counts["views"] += 1
+            counts["views"] += id(o) not in kept
         elif t is OverheadCamera:
             counts["cameras"] += 1
         elif t.__name__ == "Renderer" and t.__module__.startswith("mujoco"):

@@ -71,18 +71,24 @@ def _threads() -> int:
 def _alive() -> dict[str, int]:
     """A run's objects still in memory, counted among gc's tracked objects without collecting:
     GL contexts not freed, the camera's render views (each with a GL and a render context),
-    cameras, worlds and closed loops."""
+    cameras, worlds and closed loops. The views the process keeps for its next camera (and
+    their GL contexts) are not a run's: they are counted apart, and never more than the
+    pool's bound."""
+    from sensors import camera
     from sensors.camera import OverheadCamera, _View
     from twin.physics.sim import Twin
     from twin.run.loop import ClosedLoop
 
+    kept = {id(v) for v in camera._VIEWS._free.values()}
+    kept_gl = {id(v._gl) for v in camera._VIEWS._free.values()}
+    assert len(kept) <= camera._VIEWS.keep
     counts = {"open GL contexts": 0, "camera views": 0, "cameras": 0, "worlds": 0, "loops": 0}
     for o in gc.get_objects():
         t = type(o)
         if t.__name__ == "GLContext" and t.__module__.startswith("mujoco"):
-            counts["open GL contexts"] += getattr(o, "_context", None) is not None
+            counts["open GL contexts"] += getattr(o, "_context", None) is not None and id(o) not in kept_gl
         elif t is _View:
-            counts["camera views"] += 1
+            counts["camera views"] += id(o) not in kept
         elif t is OverheadCamera:
             counts["cameras"] += 1
         elif t is Twin:
