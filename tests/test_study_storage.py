@@ -309,6 +309,20 @@ def test_a_study_on_a_full_disk_says_so_in_one_line_and_resumes(tmp_path: Path, 
     assert not list(out.rglob(".*"))
 
 
+def _run_beyond_the_limit(out: Path, args: list[str], unwritable: str) -> None:
+    """`twin run --out OUT ARGS` under the file size limit: exit 2 with one line naming the
+    output ``unwritable`` and saying nothing was kept."""
+    res = subprocess.run(
+        _twin("run", SCENARIO, "--out", out, *args),
+        cwd=ROOT, capture_output=True, text=True, timeout=300, preexec_fn=_file_size_limit(FILE_LIMIT),
+    )  # fmt: skip
+    assert res.returncode == 2 and res.stdout == "", res
+    assert _one_line(res.stderr) == (
+        f"twin: --out {out}: cannot write {out / unwritable}: File too large; nothing of this "
+        "run was kept; raise the file size limit (ulimit -f), then run it again"
+    )
+
+
 @pytest.mark.slow
 def test_twin_run_on_a_full_disk_says_so_in_one_line_and_keeps_nothing(tmp_path: Path) -> None:
     """timeseries.csv beyond the file size limit, into an existing directory (an earlier run's
@@ -321,13 +335,25 @@ def test_twin_run_on_a_full_disk_says_so_in_one_line_and_keeps_nothing(tmp_path:
     _write(existing / "notes.txt", "mine")
     before = _state(tmp_path, mtimes=False)
     for out in (existing, tmp_path / "new" / "run"):
-        res = subprocess.run(
-            _twin("run", SCENARIO, "--out", out, *RUN_ARGS),
-            cwd=ROOT, capture_output=True, text=True, timeout=300, preexec_fn=_file_size_limit(FILE_LIMIT),
-        )  # fmt: skip
-        assert res.returncode == 2 and res.stdout == "", res
-        assert _one_line(res.stderr) == (
-            f"twin: --out {out}: cannot write {out / 'timeseries.csv'}: File too large; nothing of this "
-            "run was kept; raise the file size limit (ulimit -f), then run it again"
-        )
+        _run_beyond_the_limit(out, RUN_ARGS, "timeseries.csv")
         assert _state(tmp_path, mtimes=False) == before
+
+
+@pytest.mark.slow
+def test_twin_run_recording_on_a_full_disk_says_so_in_one_line_and_keeps_nothing(tmp_path: Path) -> None:
+    """The recording beyond the file size limit (it is written first, whole, at the run's end):
+    one line naming recording.rrd, exit 2, and nothing kept. (Rerun's own file writer, which
+    wrote it before, could leave the command waiting for ever on a full disk.)"""
+    out = tmp_path / "new" / "run"
+    before = _state(tmp_path, mtimes=False)
+    args = [a for a in RUN_ARGS if a != "--no-record"]
+    _run_beyond_the_limit(out, args, "recording.rrd")
+    assert _state(tmp_path, mtimes=False) == before
+    # Without the limit the same command writes the recording, which Rerun's reader reads.
+    res = subprocess.run(
+        _twin("run", SCENARIO, "--out", out, *args), cwd=ROOT, capture_output=True, text=True
+    )
+    assert res.returncode == 0, res.stderr
+    from twin.io.recording import chunk_count
+
+    assert (out / "recording.rrd").stat().st_size > FILE_LIMIT and chunk_count(out / "recording.rrd") > 10

@@ -268,12 +268,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
             )
         result = None
         unwritten = None  # why Rerun could not write recording.rrd whole
+        unwritable: OSError | None = None  # why recording.rrd could not be written (a full disk)
         try:
             result = loop.run(progress, recorder)
         finally:
             if recorder is not None:
                 try:
                     recorder.close(result.summary if result is not None else None)
+                except OSError as exc:  # the file alone, written at close
+                    unwritable = exc
                 except RuntimeError as exc:
                     # With no viewer, or Rerun naming its file writer, the file is what failed
                     # (a full disk, say): it is incomplete. Else a live viewer that went away
@@ -285,6 +288,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                             f"twin: warning: the recording was not fully delivered: {one_line(str(exc))}",
                             file=sys.stderr,
                         )
+        if unwritable is not None:
+            raise _cannot_write(out, "recording.rrd", unwritable)
         if unwritten is not None:
             raise _cannot_write(
                 out, "recording.rrd", OSError(None, f"Rerun's file writer failed ({unwritten})")

@@ -55,6 +55,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from sensors.camera import current_kinematics, overhead_scene
+from twin.io.outputs import write_atomic
 from twin.physics.world import ARM_ACTUATORS, ARM_JOINTS, VEHICLE_PREFIX, WALL_NAMES
 from twin.scenario import Scenario
 
@@ -444,13 +445,18 @@ class Recorder:
         self.rec = rr.RecordingStream(
             APPLICATION_ID, batcher_config=LIVE_BATCHING if connect is not None else FILE_BATCHING
         )
-        sinks: list = []
-        if path is not None:
-            sinks.append(rr.FileSink(str(path)))
-        if connect is not None:
+        self._path = path
+        self._stream: rr.BinaryStream | None = None
+        if connect is None:
+            # A file alone is kept in memory (about 2 MB a run) and written whole at close, by
+            # write_atomic: a full disk is then an OSError naming the file, where Rerun's own file
+            # writer could leave the stream's disconnect waiting on it for ever (Rerun 0.47).
+            self._stream = self.rec.binary_stream()
+        else:
+            sinks: list = [rr.FileSink(str(path))] if path is not None else []
             sinks.append(rr.GrpcSink(connect or DEFAULT_VIEWER_URL))
-        # A live viewer gets a layout at once; the final one (fitted to the data) comes at close.
-        self.rec.set_sinks(*sinks, default_blueprint=blueprint(sc) if connect is not None else None)
+            # A live viewer gets a layout at once; the final one (fitted to the data) at close.
+            self.rec.set_sinks(*sinks, default_blueprint=blueprint(sc))
         self.rec.send_recording_name(self.name)
         ov = {k: str(v) for k, v in (overrides or {}).items()}
         self.rec.send_property(
@@ -727,15 +733,19 @@ class Recorder:
 
     def close(self, summary: Mapping[str, Any] | None = None) -> None:
         """Carry the summary (if given) and the final layout, flush, release the sinks and the
-        renderer. Closing twice does nothing.
+        renderer, and write the file (a file alone: whole, atomically). Closing twice does
+        nothing.
 
         Raises:
             RuntimeError: the data could not be delivered within FLUSH_TIMEOUT_S (a viewer that
                 went away mid-run); the file sink, if any, is complete regardless.
+            OSError: the file could not be written (a full disk, say); nothing is left under its
+                name (its ``filename`` is the file).
         """
         if self._closed:
             return
         self._closed = True
+        data: bytes | None = None  # a file alone: the whole recording, read from memory
         try:
             if self._track:  # the whole track at the last cycle: the end's time cursor shows it all
                 self.rec.set_time(TIMELINE, duration=self._t_last)
@@ -751,6 +761,8 @@ class Recorder:
                 self.rec.send_property("summary", rr.AnyValues(**flat))
             self.rec.send_blueprint(self.final_blueprint(), make_active=True, make_default=True)
             self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            if self._stream is not None:  # before the disconnect, which ends the stream
+                data = self._stream.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT_S) or b""
         finally:
             if self._renderer is not None:
                 self._renderer.close()
@@ -762,6 +774,9 @@ class Recorder:
             import rerun_bindings
 
             rerun_bindings.flush_and_cleanup_orphaned_recordings()
+            self._stream = None
+        if data is not None and self._path is not None:
+            write_atomic(Path(self._path), data)
 
 
 def rerun_cli() -> str | None:
