@@ -1,6 +1,6 @@
 """Does a study scale with its workers? Runs per minute on 1 and 2 local workers and on Ray.
 
-    python bench/bench_study_scaling.py [--seeds 4] [--solver sqp_codegen] [--skip-ray]
+    python bench/bench_study_scaling.py [--seeds 10] [--solver sqp_codegen] [--skip-ray]
 
 Table 2's study file (scenarios/studies/table2.toml: ideal sensors, 3 scenarios x prior on/off)
 at its first ``--seeds`` seeds, with its pinned ``controller.solver`` set to ``--solver``, run
@@ -14,7 +14,8 @@ at least 1.8) and Ray's runs per minute against the local pool's at 2 workers (t
 equal (the machine's timings aside): the command checks it.
 
 Then the full Table 2 (300 runs) on 2 workers, if ``--table2`` is given: its wall time (target
-at most 3 minutes on this machine).
+at most 3 minutes on this machine), and (without ``--skip-ray``) the same on Ray with 2 workers,
+Ray's rate against the local pool's on a whole study.
 """
 
 from __future__ import annotations
@@ -50,7 +51,12 @@ def _method_figures(rows: list[dict]) -> list[dict]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=4, help="seeds of Table 2 per row (6 runs a seed)")
+    parser.add_argument(
+        "--seeds",
+        type=int,
+        default=10,
+        help="seeds of Table 2 per row (6 runs a seed; fewer make the start-up a larger share)",
+    )
     parser.add_argument("--solver", default="sqp_codegen")
     parser.add_argument("--skip-ray", action="store_true")
     parser.add_argument("--table2", action="store_true", help="also the whole of Table 2 on 2 workers")
@@ -88,7 +94,18 @@ def main() -> None:
         print(f"results equal across the three: {'yes' if same else 'NO'}")
         if args.table2:
             wall, rows = run_study(study, Path(tmp) / "table2", ["--workers", "2"], None)
-            print(f"\nTable 2, {len(rows)} runs on 2 workers: {wall:.0f} s (target at most 180 s)")
+            print(
+                f"\nTable 2, {len(rows)} runs on 2 workers: {wall:.0f} s (target at most 180 s)", flush=True
+            )
+            if not args.skip_ray:  # Ray's start and stop (about 6 s here) weigh less on a whole study
+                ray_wall, ray_rows = run_study(
+                    study, Path(tmp) / "table2_ray", ["--ray", "--workers", "2"], None
+                )
+                print(
+                    f"Table 2 on Ray, 2 workers: {ray_wall:.0f} s; Ray / local pool: {wall / ray_wall:.2f} "
+                    f"(target 0.9 or more); results equal: "
+                    f"{'yes' if _method_figures(ray_rows) == _method_figures(rows) else 'NO'}"
+                )
 
 
 if __name__ == "__main__":
