@@ -740,7 +740,7 @@ class Recorder:
             RuntimeError: the data could not be delivered within FLUSH_TIMEOUT_S (a viewer that
                 went away mid-run); the file sink, if any, is complete regardless.
             OSError: the file could not be written (a full disk, say); nothing is left under its
-                name (its ``filename`` is the file).
+                name.
         """
         if self._closed:
             return
