@@ -90,15 +90,14 @@ def alive() -> dict[str, int]:
 
     # The views the process keeps for its next camera are counted apart ("kept", at most the
     # pool's bound), with their GL contexts.
-    kept = {id(v) for v in camera._VIEWS._free.values()}
-    kept_gl = {id(v._gl) for v in camera._VIEWS._free.values()}
+    kept = camera._VIEWS
     counts = {"gl_open": 0, "views": 0, "kept": len(kept), "cameras": 0, "renderers": 0, "twins": 0}
     for o in gc.get_objects():
         t = type(o)
         if t.__name__ == "GLContext" and t.__module__.startswith("mujoco"):
-            counts["gl_open"] += getattr(o, "_context", None) is not None and id(o) not in kept_gl
+            counts["gl_open"] += getattr(o, "_context", None) is not None and not kept.holds(o)
         elif t is _View:
-            counts["views"] += id(o) not in kept
+            counts["views"] += not kept.holds(o)
         elif t is OverheadCamera:
             counts["cameras"] += 1
         elif t.__name__ == "Renderer" and t.__module__.startswith("mujoco"):

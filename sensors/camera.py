@@ -377,6 +377,14 @@ class _ViewPool:
         while len(self._free) > self.keep:
             self._free.popitem(last=False)[1].close()
 
+    def __len__(self) -> int:
+        return len(self._free)
+
+    def holds(self, obj: object) -> bool:
+        """Whether ``obj`` is a kept view or a kept view's GL context (for counting what a run
+        left alive: these are the process's, not the run's)."""
+        return any(obj is v or obj is v._gl for v in self._free.values())
+
     def clear(self) -> None:
         """Free every kept view's GL and render contexts."""
         while self._free:

@@ -79,16 +79,15 @@ def _alive() -> dict[str, int]:
     from twin.physics.sim import Twin
     from twin.run.loop import ClosedLoop
 
-    kept = {id(v) for v in camera._VIEWS._free.values()}
-    kept_gl = {id(v._gl) for v in camera._VIEWS._free.values()}
-    assert len(kept) <= camera._VIEWS.keep
+    kept = camera._VIEWS
+    assert len(kept) <= kept.keep
     counts = {"open GL contexts": 0, "camera views": 0, "cameras": 0, "worlds": 0, "loops": 0}
     for o in gc.get_objects():
         t = type(o)
         if t.__name__ == "GLContext" and t.__module__.startswith("mujoco"):
-            counts["open GL contexts"] += getattr(o, "_context", None) is not None and id(o) not in kept_gl
+            counts["open GL contexts"] += getattr(o, "_context", None) is not None and not kept.holds(o)
         elif t is _View:
-            counts["camera views"] += id(o) not in kept
+            counts["camera views"] += not kept.holds(o)
         elif t is OverheadCamera:
             counts["cameras"] += 1
         elif t is Twin:
