@@ -55,21 +55,27 @@ def _run_study(study: Path, out: Path, workers: int, seeds: int | None = None) -
     return run_study(study, out, ["--workers", str(workers)], seeds)
 
 
-def table2(solvers: list[str], seeds: int, workers: int = 2) -> None:
-    """Wall time of ``twin study table2.toml`` (``seeds`` seeds a row, 6 rows), per solver."""
+def table2_study(directory: Path, solver: str) -> Path:
+    """scenarios/studies/table2.toml with ``solver`` as its solver and its scenarios' paths made
+    absolute, written to ``directory/table2_<solver>.toml``."""
     src = (ROOT / "scenarios/studies/table2.toml").read_text(encoding="utf-8")
     scen = str(ROOT / "scenarios").replace("\\", "/")
     src = src.replace('"../paper_curve_', f'"{scen}/paper_curve_')
+    # The shipped file pins the solver it was measured with: this run's replaces it.
+    body = re.sub(r"(?m)^controller\.solver = .*$", f'controller.solver = "{solver}"', src, count=1)
+    if body == src and f'controller.solver = "{solver}"' not in src:
+        body = src.replace("[fixed]\n", f'[fixed]\ncontroller.solver = "{solver}"\n', 1)
+    return _study_file(directory, f"table2_{solver}", body)
+
+
+def table2(solvers: list[str], seeds: int, workers: int = 2) -> None:
+    """Wall time of ``twin study table2.toml`` (``seeds`` seeds a row, 6 rows), per solver."""
     print(f"\nTable 2 ({6 * seeds} runs, {workers} workers, ideal sensors), wall time of the whole command")
     print(f"{'solver':<14}{'wall s':>9}{'runs':>6}{'success':>9}{'clear m':>9}{'nmpc ms med':>13}")
     walls = {}
     with tempfile.TemporaryDirectory() as tmp:
         for solver in solvers:
-            # The shipped file pins the solver it was measured with: this run's replaces it.
-            body = re.sub(r"(?m)^controller\.solver = .*$", f'controller.solver = "{solver}"', src, count=1)
-            if body == src and f'controller.solver = "{solver}"' not in src:
-                body = src.replace("[fixed]\n", f'[fixed]\ncontroller.solver = "{solver}"\n', 1)
-            study = _study_file(Path(tmp), f"table2_{solver}", body)
+            study = table2_study(Path(tmp), solver)
             wall, rows = _run_study(study, Path(tmp) / f"out_{solver}", workers, seeds)
             ok = sum(r["success"] == "true" for r in rows)
             clear = statistics.mean(float(r["clearance_m"]) for r in rows)

@@ -24,21 +24,7 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from bench_loop import run_study  # the same twin study runner (this script's directory is on sys.path)
-
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def _study(directory: Path, solver: str) -> Path:
-    text = (ROOT / "scenarios" / "studies" / "table2.toml").read_text(encoding="utf-8")
-    pinned = 'controller.solver = "ipopt"\n'  # the shipped study pins the solver it was measured with
-    if pinned not in text:
-        raise SystemExit(f"table2.toml no longer pins {pinned.strip()}: update this benchmark")
-    text = text.replace(pinned, f'controller.solver = "{solver}"\n', 1)
-    text = text.replace('"../', f'"{ROOT / "scenarios"}/')
-    path = directory / "table2_scaling.toml"
-    path.write_text(text, encoding="utf-8")
-    return path
+from bench_loop import run_study, table2_study  # the same runner and study (this directory is on sys.path)
 
 
 def _method_figures(rows: list[dict]) -> list[dict]:
@@ -65,7 +51,7 @@ def main() -> None:
     if not args.skip_ray:
         modes.append(("Ray, 2 workers", ["--ray", "--workers", "2"]))
     with tempfile.TemporaryDirectory(prefix="bench-scaling-") as tmp:
-        study = _study(Path(tmp), args.solver)
+        study = table2_study(Path(tmp), args.solver)
         run_study(study, Path(tmp) / "warm", ["--workers", "1"], 1)  # the solver's compile, once
         results = {}
         print("| how | runs | wall (s) | runs per minute | a run's wall (s, mean) | workers busy |")
