@@ -202,6 +202,7 @@ def test_work_of_any_accepted_run_is_bounded() -> None:
 @example(key="scenario.name", value="../x", as_text=False)
 @example(key="scenario.name", value="a\nb", as_text=False)
 @example(key="obstacles.0.name", value="x/../../y", as_text=False)
+@example(key="scenario.description", value=[math.nan, "\U00010000"], as_text=True)  # not TOML: a string
 def test_any_value_of_any_key_is_loaded_or_refused_in_one_line(key: str, value: Any, as_text: bool) -> None:
     given_value = _toml(value) if as_text else value
     try:
@@ -216,6 +217,10 @@ def test_any_value_of_any_key_is_loaded_or_refused_in_one_line(key: str, value: 
     f = next(f for k, f, _ in FIELDS if k == key)
     meta = f.metadata
     nums = [x for x in _flat(value) if isinstance(x, (int, float)) and not isinstance(x, bool)]
+    if as_text and isinstance(_loaded(sc, key), str):
+        # A text that is not TOML (here: surrogate escapes, which TOML refuses) is the string
+        # itself, as --set takes it: a string key holds the text, not the numbers drawn for it.
+        nums = []
     for x in nums:
         if math.isinf(x) and meta.get("allow_inf"):
             continue
@@ -224,6 +229,13 @@ def test_any_value_of_any_key_is_loaded_or_refused_in_one_line(key: str, value: 
     assert work["physics_steps"] <= MAX_DURATION_S / 0.0005
     assert work["timeseries_values"] <= 360_001 * 135
     assert work["nmpc_variables"] <= 200 * 8
+
+
+def _loaded(sc: Any, key: str) -> Any:
+    """The value the scenario holds for a dotted key (``obstacles.0.name``: the first obstacle's)."""
+    for part in key.split("."):
+        sc = sc[int(part)] if part.isdigit() else getattr(sc, part)
+    return sc
 
 
 def _flat(value: Any) -> list[Any]:
