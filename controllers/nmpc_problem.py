@@ -31,6 +31,7 @@ obstacles. ``ParamLayout`` says where each value goes in the flat parameter vect
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 
 import casadi as ca
 import numpy as np
@@ -420,6 +421,7 @@ def kkt_multipliers(grad: np.ndarray, v: np.ndarray) -> np.ndarray | None:
     return lam
 
 
+@cache  # the source of loaded code does not change in a process; reading it costs 50 ms a run
 def problem_source_hash() -> str:
     """A hash of the source of everything that shapes the SQP problem (this module's builders
     and options, the model), for the compiled library's key; "" where the source is not
