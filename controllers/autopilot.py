@@ -27,6 +27,7 @@ from typing import Protocol
 import numpy as np
 
 from controllers.allocation import FinMap
+from controllers.degraded import DeadReckoner, dead_reckoning_growth_m, evasive_wrench
 from controllers.eso import EsoGains, ExtendedStateObserver
 from controllers.guidance import SplinePath, horizon_reference, progress_target
 from controllers.model import ModelParams
@@ -36,6 +37,8 @@ from controllers.tracking import ObstacleTracker, TrackingConfig
 # The reference runs this far past the path's end, so the vehicle is not pulled to a stop on
 # the goal (docs/method.md §12.19).
 PATH_EXTENSION_M = 5.0
+# The evasive plan steers towards the path point this far ahead of the closest one (m).
+EVASIVE_TARGET_AHEAD_M = 1.5
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,9 @@ class AutopilotConfig:
     ``max_failed_solves``: failed or late solves in a row (each applies the previous plan's
     next input) after which the fins stop until a solve succeeds in time.
     ``pose_timeout_s``: the fins stop while the last pose is older than this (s).
+    ``degraded_mode``: what the two limits above do: "stop" (the fins stop, the paper's) or
+    "avoid" (dead reckoning on the ESO while the pose is old, the evasive plan after failed
+    solves; controllers/degraded.py).
     ``enforce_wall_deadline``: a solve whose measured time exceeds Ts is late too (else only
     counted; only injected slow solves are late, so runs repeat).
     """
@@ -68,6 +74,11 @@ class AutopilotConfig:
     max_failed_solves: int = 5
     pose_timeout_s: float = 1.0
     enforce_wall_deadline: bool = False
+    degraded_mode: str = "stop"
+
+    def __post_init__(self) -> None:
+        if self.degraded_mode not in ("stop", "avoid"):
+            raise ValueError(f"degraded_mode = {self.degraded_mode!r}: must be 'stop' or 'avoid'")
 
 
 class NmpcSolver(Protocol):
@@ -138,7 +149,10 @@ class Health:
     ``fallbacks`` cycles that applied the previous plan's next input instead; ``safe_stops``
     times the fins were stopped after more than max_failed_solves failures in a row, and
     ``safe_stop_s`` the time they stayed stopped; ``pose_timeouts`` / ``pose_lost_s`` the
-    same for a pose older than pose_timeout_s; ``coasting_s`` control time with no new pose
+    same for a pose older than pose_timeout_s (with ``degraded_mode = "avoid"`` the same
+    counts are of the evasive plan and of dead reckoning: the fins do not stop);
+    ``degraded_s`` the control time with either limit passed (in the stop mode
+    safe_stop_s + pose_lost_s); ``coasting_s`` control time with no new pose
     since the previous cycle (the ESO runs on its model); ``stale_frames`` frames that came after
     a newer one (late) and were dropped; ``non_finite_inputs`` solutions with NaN or infinite
     inputs (taken as failed).
@@ -152,6 +166,7 @@ class Health:
     safe_stop_s: float = 0.0
     pose_timeouts: int = 0
     pose_lost_s: float = 0.0
+    degraded_s: float = 0.0
     coasting_s: float = 0.0
     stale_frames: int = 0
     non_finite_inputs: int = 0
@@ -174,7 +189,9 @@ class Plan:
     ``solved``: the solver's success, None when nothing was solved this cycle; ``solve_time_s``
     the solve's duration (s; an injected slow solve's, else measured); ``late``: it came after
     Ts; ``fallback``: the previous plan's next input was applied instead; ``safe_stop``: why the
-    fins are stopped ("solver", "pose"), "" when they are not.
+    fins are stopped ("solver", "pose"), "" when they are not; ``degraded``: what the "avoid"
+    degraded mode does this cycle: "pose" (dead reckoning), "solver" (the evasive plan),
+    "pose+solver" or "" (always "" in the stop mode).
     """
 
     x_pred: np.ndarray | None = None
@@ -187,6 +204,7 @@ class Plan:
     late: bool = False
     fallback: bool = False
     safe_stop: str = ""
+    degraded: str = ""
 
 
 @dataclass(frozen=True)
@@ -351,7 +369,7 @@ class Planner:
             stop = "solver"
         elif pose_age_s > cfg.pose_timeout_s:
             stop = "pose"
-        if stop:
+        if stop:  # counted alike in both modes: in "avoid" the fins keep going (plan())
             if self._stopped != stop:
                 if stop == "solver":
                     h.safe_stops += 1
@@ -361,6 +379,7 @@ class Planner:
                 h.safe_stop_s += self.ts_s
             else:
                 h.pose_lost_s += self.ts_s
+            h.degraded_s += self.ts_s
         self._stopped = stop
         return u, fallback, stop
 
@@ -381,8 +400,39 @@ class Planner:
         now, r_th = obs[:, 0:2], obs[:, 4]
         res, solve_s, late = self._solve(x0, d_hat, tau, xref, now, pred, r_th)
         u, fallback, stop = self._decide(est.pose_age_s, res, late)
+        degraded = ""
+        if cfg.degraded_mode == "avoid":
+            solver_bad = self._failures > cfg.max_failed_solves
+            pose_old = est.pose_age_s > cfg.pose_timeout_s
+            degraded = "+".join(w for w, on in (("pose", pose_old), ("solver", solver_bad)) if on)
+            if solver_bad:  # the evasive plan, not the fins off
+                fins = cfg.fins
+                target = self.path.point(self._s_est + EVASIVE_TARGET_AHEAD_M)
+                u = evasive_wrench(
+                    x0,
+                    obs,
+                    (target[0], target[1]),
+                    cfg.model,
+                    self.desired_speed_mps,
+                    2.0 * fins.max_thrust_n,
+                    2.0 * fins.lever_arm_m * fins.max_thrust_n,
+                    d_hat,
+                )
+            stop = ""
         freqs = (0.0, 0.0) if stop else cfg.fins.to_frequencies(*u)
-        plan = Plan(res.x_pred, pred, now, r_th, bool(res.success), res.status, solve_s, late, fallback, stop)
+        plan = Plan(
+            res.x_pred,
+            pred,
+            now,
+            r_th,
+            bool(res.success),
+            res.status,
+            solve_s,
+            late,
+            fallback,
+            stop,
+            degraded,
+        )
         return freqs, plan
 
 
@@ -428,6 +478,8 @@ class Autopilot:
         self._last_ctrl_pose: tuple[np.ndarray, float] | None = None  # last new pose a cycle saw
         self._diff_vel = np.zeros(3)  # the differentiated-pose velocity (no ESO)
         self._pose_seen = -math.inf  # the capture time of the newest pose the last cycle had
+        self._eso_version = 0  # counts the ESO's changes (the dead reckoner copies it anew)
+        self._dead = DeadReckoner(self.eso, lambda a, b: self._segments(a, b, forget=False))
 
     @property
     def nmpc(self) -> NmpcSolver:
@@ -450,10 +502,11 @@ class Autopilot:
         return (float(self._tau[0]), float(self._tau[1]))
 
     # ------------------------------------------------------------------------------ camera
-    def _segments(self, a: float, b: float) -> list[tuple[float, float, float]]:
-        """(f_u, f_r, duration) pieces of the applied input over [a, b] (s); forgets older inputs."""
+    def _segments(self, a: float, b: float, forget: bool = True) -> list[tuple[float, float, float]]:
+        """(f_u, f_r, duration) pieces of the applied input over [a, b] (s); forgets the inputs
+        older than a unless told not to (the dead reckoner, which runs ahead of the ESO)."""
         ins = self._inputs
-        while len(ins) > 1 and ins[1][0] <= a:
+        while forget and len(ins) > 1 and ins[1][0] <= a:
             ins.pop(0)
         out = []
         for i, (t0, (f_u, f_r)) in enumerate(ins):
@@ -471,6 +524,7 @@ class Autopilot:
                 for f_u, f_r, d in self._segments(self.t_eso, t_capture):
                     self.eso.coast(f_u, f_r, d)
                 self.t_eso = t_capture
+                self._eso_version += 1
             return
         if self.initialised and t_capture <= self.t_measured:
             self.health.stale_frames += 1  # a late frame after a newer one: the ESO is past it
@@ -483,12 +537,23 @@ class Autopilot:
         elif t_capture > self.t_eso:
             self.eso.update_segments(*self.last_pose, self._segments(self.t_eso, t_capture))
         self.t_eso = t_capture
+        self._eso_version += 1
+
+    def _dead_reckoning(self, t: float) -> bool:
+        """Whether the vehicle dead-reckons at t (s): the "avoid" degraded mode, with the ESO,
+        and the last pose older than pose_timeout_s."""
+        cfg = self.config
+        return cfg.degraded_mode == "avoid" and cfg.use_eso and t - self.t_measured > cfg.pose_timeout_s
 
     def believed_pose(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The pose [x m, y m, psi rad] believed at t (s), the last measured one carried to t with
-        the ESO's velocity estimate, and that velocity [u, v, r]; None before the first pose."""
+        the ESO's velocity estimate, and that velocity [u, v, r]; None before the first pose.
+        Dead reckoning (:meth:`_dead_reckoning`): the ESO coasted to t, its pose and velocity."""
         if not self.initialised:
             return None
+        if self._dead_reckoning(t):
+            eso = self._dead.at(t, self.t_eso, self._eso_version)
+            return eso.pose, eso.velocity
         vel = self.eso.velocity
         return carry_pose(self.last_pose, vel, t - self.t_measured), vel
 
@@ -568,13 +633,18 @@ class Autopilot:
             oid: (tr.position.copy(), tr.velocity.copy(), float(tr.r_th))
             for oid, tr in self.tracker.tracks.items()
         }
+        obstacles = self._nmpc_obstacles(np.array([x_m, y_m]))
+        if self._dead_reckoning(t) and len(obstacles):
+            # The dead-reckoned position may be off: every safety radius grows by as much.
+            obstacles = obstacles.copy()
+            obstacles[:, 4] += dead_reckoning_growth_m(t - self.t_measured)
         return Estimate(
             pose_measured=meas.copy(),
             pose_age_s=t - self.t_measured,
             state=np.array([x_m, y_m, psi_m, *vel]),
             velocity=np.array(vel, dtype=float),
             disturbance=np.array(d_hat, dtype=float),
-            obstacles=self._nmpc_obstacles(np.array([x_m, y_m])),
+            obstacles=obstacles,
             tracks=tracks,
         )
 

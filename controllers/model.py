@@ -57,6 +57,13 @@ def state_derivative(
     return np.array(_rhs(s, tau, d, p, math.cos, math.sin))
 
 
+def state_derivative_floats(
+    s: Sequence[float], tau: Sequence[float], d: Sequence[float], p: ModelParams
+) -> list[float]:
+    """d/dt [x, y, psi, u, v, r] in plain Python floats (for many small evaluations)."""
+    return _rhs(s, tau, d, p, math.cos, math.sin)
+
+
 def state_derivative_casadi(s: Any, tau: Any, d: Any, p: ModelParams) -> Any:
     """d/dt [x, y, psi, u, v, r] as a CasADi expression (SX or MX)."""
     import casadi as ca  # here, not at import: the parameters above need no CasADi (twin.scenario)

@@ -114,4 +114,5 @@ def autopilot_config(sc: Scenario) -> AutopilotConfig:
         max_failed_solves=c.max_failed_solves,
         pose_timeout_s=c.pose_timeout_s,
         enforce_wall_deadline=c.enforce_wall_deadline,
+        degraded_mode=c.degraded_mode,
     )

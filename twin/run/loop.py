@@ -203,7 +203,9 @@ class ClosedLoop:
         self, progress: Callable[[float, float], None] | None, recorder: Recorder | None
     ) -> Generator[Tick, Command | None, RunResult]:
         sc, tw = self.sc, self.tw
-        log = RunLog(tw, self.path, sc.sensors.sonar.gate_m, ARM_ACTUATORS)
+        log = RunLog(
+            tw, self.path, sc.sensors.sonar.gate_m, ARM_ACTUATORS, control_steps(sc) * sc.physics.timestep_s
+        )
         events, control = self._clocks(log, progress, recorder)
         n_total = control.n_total
         if recorder is not None:

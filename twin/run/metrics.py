@@ -10,6 +10,10 @@ import numpy as np
 
 from twin.scenario import ARM_RANGES
 
+# A vehicle going astern faster than this (m/s, true surge) is reversing (summary.json's
+# reversing_s: the paper's closest-point reference makes backing up an optimum near obstacles).
+REVERSING_MPS = -0.02
+
 if TYPE_CHECKING:
     from controllers.autopilot import Command, Health
     from controllers.guidance import SplinePath
@@ -108,10 +112,15 @@ class RunLog:
         path: the truth's path (the controller keeps its own).
         gate_m: how near a track must be to a true obstacle to be its estimate in the time series.
         arm_joints: the manipulator's joints, the last columns.
+        ts_s: the control period (s): a cycle that starts with the vehicle reversing counts it
+            for summary.json's ``reversing_s``.
     """
 
-    def __init__(self, tw: Twin, path: SplinePath, gate_m: float, arm_joints: tuple[str, ...]) -> None:
-        self.tw, self.path, self.gate_m = tw, path, gate_m
+    def __init__(
+        self, tw: Twin, path: SplinePath, gate_m: float, arm_joints: tuple[str, ...], ts_s: float
+    ) -> None:
+        self.tw, self.path, self.gate_m, self.ts_s = tw, path, gate_m, ts_s
+        self.reversing_cycles = 0  # cycles that start with u < REVERSING_MPS
         self.n_obstacles = len(tw.scenario.obstacles)
         self.columns = timeseries_columns(self.n_obstacles, arm_joints)
         self.rows: list[list[float]] = []
@@ -142,6 +151,7 @@ class RunLog:
             self.solve_ms.append((plan.solve_time_s or 0.0) * 1000.0)
             self.failures += not plan.solved
         self.cross.append(abs(tick.cross_track_m))
+        self.reversing_cycles += truth[3] < REVERSING_MPS
         self.travelled += math.hypot(truth[0] - self._prev_xy[0], truth[1] - self._prev_xy[1])
         self._prev_xy = (truth[0], truth[1])
         tw = self.tw
@@ -192,6 +202,7 @@ class RunLog:
             "contacts": int(tw.contact_counts["obstacles"] + tw.contact_counts["walls"]),
             "clearance_m": float(monitor.min_clearance_m) if has_obstacles else None,
             "travelled_m": float(self.travelled),
+            "reversing_s": round(self.reversing_cycles * self.ts_s, 6),
             "path_length_m": float(self.path.length),
             "cross_track_m": stats(self.cross, ("mean", "rms", "max")),
             "nmpc_ms": stats(self.solve_ms, ("median", "p95", "max")),

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from controllers.degraded import DEAD_RECKONING_SPEED_ERROR_MPS
 from controllers.model import ModelParams
 from sensors.sonar_params import SonarParams
 from twin.scenario.engine import SAFE_NAME, setting
@@ -351,6 +352,14 @@ class ControllerConfig:
         "the fins stop while the last pose is older than this (s); the ESO coasts before",
         gt=0.0,
         le=3600.0,
+    )
+    degraded_mode: str = setting(
+        "stop",
+        "what the two limits above do: stop, the fins stop (the paper's); avoid, dead reckoning on "
+        "the ESO while the pose is older than pose_timeout_s (the NMPC solves on, every r_th grown "
+        f"by {DEAD_RECKONING_SPEED_ERROR_MPS} m/s x the pose's age), and an evasive plan (towards "
+        "the path, away from the nearest track) after more than max_failed_solves failures",
+        choices=("stop", "avoid"),
     )
     enforce_wall_deadline: bool = setting(
         False,
