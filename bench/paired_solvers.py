@@ -1,13 +1,14 @@
-"""Two solvers' closed loops, paired by seed: is there a difference?
+"""Two solvers' closed loops (or two values of any key), paired by seed: is there a difference?
 
     python bench/paired_solvers.py RESULTS.csv [--a ipopt] [--b sqp_codegen]
     python bench/paired_solvers.py A_RESULTS.csv --against B_RESULTS.csv [--a ipopt] [--b sqp_codegen]
+    python bench/paired_solvers.py RESULTS.csv --key controller.degraded_mode --a stop --b avoid
 
 Reads a study's results.csv with a ``controller.solver`` column (e.g.
-scenarios/studies/solver_default.toml's) and pairs the runs of solvers A and B by scenario and
-seed. With ``--against``, the two files are one study measured twice, with solver A and with
-solver B: its runs are paired by run id (scenario, cell and seed) and grouped by scenario and
-cell. Per group and over all of them it prints:
+scenarios/studies/solver_default.toml's; ``--key`` names another grid key) and pairs the runs of
+solvers A and B by scenario, case and seed. With ``--against``, the two files are one study
+measured twice, with solver A and with solver B: its runs are paired by run id (scenario, cell
+and seed) and grouped by scenario and cell. Per group and over all of them it prints:
 
 * success: the runs each solver succeeds in, and the discordant pairs (A only, B only) with
   McNemar's exact two-sided p-value (a binomial test on the discordant pairs);
@@ -70,15 +71,17 @@ def mcnemar(a_only: int, b_only: int) -> float:
     return float(stats.binomtest(min(a_only, b_only), n, 0.5).pvalue)
 
 
-def compare(rows: list[dict], a: str, b: str) -> dict[str, dict]:
-    """Per scenario (and "all"): the pairs' success counts and paired differences."""
+def compare(rows: list[dict], a: str, b: str, key: str = "controller.solver") -> dict[str, dict]:
+    """Per scenario (and case, in a study with cases; and "all"): the pairs' success counts and
+    paired differences, A and B being two values of the column ``key``."""
     runs: dict[tuple[str, int], dict[str, dict]] = defaultdict(dict)
     for r in rows:
-        runs[(r["scenario"], int(float(r["seed"])))][r["controller.solver"]] = r
+        group = r["scenario"] + (f" {r['case']}" if r.get("case") else "")
+        runs[(group, int(float(r["seed"])))][r[key]] = r
     groups: dict[str, list[tuple[dict, dict]]] = defaultdict(list)
-    for (scenario, _), by in sorted(runs.items()):
+    for (group, _), by in sorted(runs.items()):
         if a in by and b in by:
-            groups[scenario].append((by[a], by[b]))
+            groups[group].append((by[a], by[b]))
             groups["all"].append((by[a], by[b]))
     out = {}
     for name, pairs in groups.items():
@@ -105,7 +108,7 @@ def pair_files(rows_a: list[dict], rows_b: list[dict], a: str, b: str) -> list[d
         for r in rows:
             if r["run_id"] in ids:
                 cell = r["run_id"].rsplit(".seed", 1)[0]
-                out.append({**r, "scenario": cell, "controller.solver": solver})
+                out.append({**r, "scenario": cell, "case": "", "controller.solver": solver})
     return out
 
 
@@ -115,11 +118,12 @@ def main() -> None:
     parser.add_argument("--against", type=Path, help="the same study's results.csv with solver B")
     parser.add_argument("--a", default="ipopt", help="the reference solver")
     parser.add_argument("--b", default="sqp_codegen", help="the solver compared with it")
+    parser.add_argument("--key", default="controller.solver", help="the column whose values A and B are")
     args = parser.parse_args()
     rows = _read(args.results)
     if args.against is not None:
         rows = pair_files(rows, _read(args.against), args.a, args.b)
-    table = compare(rows, args.a, args.b)
+    table = compare(rows, args.a, args.b, "controller.solver" if args.against is not None else args.key)
     print(f"| scenario | pairs | success {args.a} / {args.b} | discordant | McNemar p | ", end="")
     print(" | ".join(f"{label}: {args.b} - {args.a}, 95 % interval" for _, label in FIGURES) + " |")
     print("|---|---|---|---|---|" + "---|" * len(FIGURES))

@@ -14,7 +14,8 @@ summary field but the machine's timings (twin.study.TIMING_COLUMNS), every time-
 but the NMPC's measured solve time (``nmpc_ms``), and every entity of the recording on the
 simulated-time timeline (read with Rerun's own reader; the wall-clock ``log_time``, the row ids,
 the measured solve times' plot and the summary document aside). It prints one line per run
-and a total, and exits 1 if any run differs.
+and a total, and exits 1 if any run differs. ``--new-fields``: a summary field only B has (B's
+version added it) is not a difference.
 
 ``shipped`` compares a sample's summaries with the shipped ``results.csv`` rows of the same run
 ids (the studies' own measured figures, made on other library versions, so held to a relative
@@ -87,12 +88,15 @@ def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _summary_diff(a: Path, b: Path) -> list[str]:
+def _summary_diff(a: Path, b: Path, new_fields: bool = False) -> list[str]:
+    """The summary fields that differ; with ``new_fields`` a field only B has is not a difference
+    (B made by a version whose summary gained fields)."""
     from twin.study import TIMING_COLUMNS
 
     fa = _flat(json.loads(a.read_text()))
     fb = _flat(json.loads(b.read_text()))
-    return [f"summary {k}: {fa.get(k)!r} != {fb.get(k)!r}" for k in sorted(set(fa) | set(fb))
+    keys = sorted(set(fa) | (set() if new_fields else set(fb)))
+    return [f"summary {k}: {fa.get(k)!r} != {fb.get(k)!r}" for k in keys
             if k not in TIMING_COLUMNS and fa.get(k) != fb.get(k)]  # fmt: skip
 
 
@@ -153,7 +157,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             print(f"{rel}: missing in {args.b}")
             differ += 1
             continue
-        diffs = _summary_diff(a / "summary.json", b / "summary.json")
+        diffs = _summary_diff(a / "summary.json", b / "summary.json", args.new_fields)
         diffs += _timeseries_diff(a / "timeseries.csv", b / "timeseries.csv")
         if not args.no_recording:
             diffs += _recording_diff(a / "recording.rrd", b / "recording.rrd", tuple(args.skip_entity))
@@ -224,6 +228,9 @@ def main(argv: list[str] | None = None) -> int:
     cmp.add_argument("a", type=Path)
     cmp.add_argument("b", type=Path)
     cmp.add_argument("--no-recording", action="store_true")
+    cmp.add_argument(
+        "--new-fields", action="store_true", help="a summary field that only B has is not a difference"
+    )
     cmp.add_argument(
         "--skip-entity",
         action="append",

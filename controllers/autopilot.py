@@ -27,7 +27,7 @@ from typing import Protocol
 import numpy as np
 
 from controllers.allocation import FinMap
-from controllers.degraded import DeadReckoner, dead_reckoning_growth_m, evasive_wrench
+from controllers.degraded import DEGRADED_MODES, DeadReckoner, dead_reckoning_growth_m, evasive_wrench
 from controllers.eso import EsoGains, ExtendedStateObserver
 from controllers.guidance import SplinePath, horizon_reference, progress_target
 from controllers.model import ModelParams
@@ -54,7 +54,7 @@ class AutopilotConfig:
     ``pose_timeout_s``: the fins stop while the last pose is older than this (s).
     ``degraded_mode``: what the two limits above do: "stop" (the fins stop, the paper's) or
     "avoid" (dead reckoning on the ESO while the pose is old, the evasive plan after failed
-    solves; controllers/degraded.py).
+    solves; controllers/degraded.py; without the ESO an old pose still stops the fins).
     ``enforce_wall_deadline``: a solve whose measured time exceeds Ts is late too (else only
     counted; only injected slow solves are late, so runs repeat).
     """
@@ -77,8 +77,8 @@ class AutopilotConfig:
     degraded_mode: str = "stop"
 
     def __post_init__(self) -> None:
-        if self.degraded_mode not in ("stop", "avoid"):
-            raise ValueError(f"degraded_mode = {self.degraded_mode!r}: must be 'stop' or 'avoid'")
+        if self.degraded_mode not in DEGRADED_MODES:
+            raise ValueError(f"degraded_mode = {self.degraded_mode!r}: must be one of {DEGRADED_MODES}")
 
 
 class NmpcSolver(Protocol):
@@ -401,9 +401,10 @@ class Planner:
         res, solve_s, late = self._solve(x0, d_hat, tau, xref, now, pred, r_th)
         u, fallback, stop = self._decide(est.pose_age_s, res, late)
         degraded = ""
-        if cfg.degraded_mode == "avoid":
+        pose_old = est.pose_age_s > cfg.pose_timeout_s
+        # Without the ESO there is nothing to dead-reckon with: an old pose still stops the fins.
+        if cfg.degraded_mode == "avoid" and (cfg.use_eso or not pose_old):
             solver_bad = self._failures > cfg.max_failed_solves
-            pose_old = est.pose_age_s > cfg.pose_timeout_s
             degraded = "+".join(w for w, on in (("pose", pose_old), ("solver", solver_bad)) if on)
             if solver_bad:  # the evasive plan, not the fins off
                 fins = cfg.fins

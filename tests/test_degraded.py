@@ -73,6 +73,17 @@ def test_stop_mode_counts_its_stopped_time_as_degraded() -> None:
     assert h["degraded_s"] == pytest.approx(h["pose_lost_s"] + h["safe_stop_s"])
 
 
+def test_without_the_eso_an_old_pose_still_stops_the_fins() -> None:
+    """Nothing to dead-reckon with: the avoid mode stops the fins past the pose timeout as the
+    stop mode does, the same run."""
+    over = {"faults.camera.blackout_window_s": [10.0, 13.0], "controller.use_eso": "false"}
+    a = loop("stop", 0, 16.0, **over).run()
+    b = loop("avoid", 0, 16.0, **over).run()
+    assert a.summary["faults"]["autopilot"]["pose_lost_s"] == pytest.approx(11 * TS)
+    assert without_machine(a.summary) == without_machine(b.summary)
+    np.testing.assert_array_equal(series(a)["fin_left_hz"], series(b)["fin_left_hz"])
+
+
 @pytest.mark.slow
 def test_dead_reckoning_holds_the_pose_to_its_bound_and_grows_every_safety_radius() -> None:
     """A 10 s blackout in the avoid mode: the fins keep going, the believed pose (the ESO coasted

@@ -261,11 +261,18 @@ def test_the_shipped_studies_load_with_their_sizes() -> None:
     names = {p.stem for p in STUDIES}
     assert {"table2", "scan_period", "sensor_realism", "eso_ablation"} <= names
     sizes = {p.stem: load_study(p) for p in STUDIES}
-    # Only the fault study (written with cases) has cases: the others' study.json pins are what
-    # they were before cases existed.
-    assert not any("cases" in s.identity() or s.cases for name, s in sizes.items() if name != "faults")
+    # Only the fault studies (written with cases) have cases: the others' study.json pins are
+    # what they were before cases existed.
+    with_cases = {"faults", "degraded_mode"}
+    assert not any("cases" in s.identity() or s.cases for name, s in sizes.items() if name not in with_cases)
     faults = sizes["faults"]
     assert len(faults.cases) == 30 and len(faults.runs()) == 30 * 20 and min(faults.seeds) >= 1000
+    # The degraded mode: both modes on the same 50 seeds, on cases that are the faults study's.
+    dm = sizes["degraded_mode"]
+    assert tuple(dict(dm.grid)["controller.degraded_mode"]) == ("stop", "avoid") and len(dm.seeds) == 50
+    same = dict(faults.cases)
+    assert all(same.get(label) == keys for label, keys in dm.cases)
+    assert len(dm.runs()) == len(dm.cases) * 2 * 50
     t2 = sizes["table2"]
     assert len(t2.runs()) == 3 * 2 * 50 and min(t2.seeds) >= 1000
     assert len(t2.references) == 6

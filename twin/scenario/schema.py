@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from controllers.degraded import DEAD_RECKONING_SPEED_ERROR_MPS
+from controllers.degraded import DEAD_RECKONING_SPEED_ERROR_MPS, DEGRADED_MODES
 from controllers.model import ModelParams
 from sensors.sonar_params import SonarParams
 from twin.scenario.engine import SAFE_NAME, setting
@@ -343,13 +343,14 @@ class ControllerConfig:
     max_failed_solves: int = setting(
         5,
         "failed or late NMPC solves in a row (each applies the previous plan's next input) after "
-        "which the fins stop until a solve succeeds in time",
+        "which the fins stop until a solve succeeds in time (degraded_mode = avoid: the evasive plan)",
         ge=1,
         le=10000,
     )
     pose_timeout_s: float = setting(
         1.0,
-        "the fins stop while the last pose is older than this (s); the ESO coasts before",
+        "the fins stop while the last pose is older than this (s; degraded_mode = avoid: dead "
+        "reckoning); the ESO coasts before",
         gt=0.0,
         le=3600.0,
     )
@@ -357,9 +358,11 @@ class ControllerConfig:
         "stop",
         "what the two limits above do: stop, the fins stop (the paper's); avoid, dead reckoning on "
         "the ESO while the pose is older than pose_timeout_s (the NMPC solves on, every r_th grown "
-        f"by {DEAD_RECKONING_SPEED_ERROR_MPS} m/s x the pose's age), and an evasive plan (towards "
-        "the path, away from the nearest track) after more than max_failed_solves failures",
-        choices=("stop", "avoid"),
+        f"by {DEAD_RECKONING_SPEED_ERROR_MPS} m/s x the pose's age), and after the failed solves a "
+        "short evasive plan: of a few inputs held for 3 s on the model, the one that stays outside "
+        "every track's predicted safety circle and gets nearest the path ahead (without the ESO "
+        "an old pose still stops the fins)",
+        choices=DEGRADED_MODES,
     )
     enforce_wall_deadline: bool = setting(
         False,
