@@ -14,8 +14,8 @@ from twin.scenario import load_scenario
 
 SUMMARY_KEYS = {
     "success", "reached_goal", "status", "diverged_at_s", "divergence", "collisions", "contacts",
-    "clearance_m", "travelled_m", "path_length_m", "cross_track_m", "nmpc_ms", "nmpc_failures",
-    "nmpc_overruns", "sim_s",
+    "clearance_m", "travelled_m", "reversing_s", "path_length_m", "cross_track_m", "nmpc_ms",
+    "nmpc_failures", "nmpc_overruns", "sim_s",
     "wall_s", "realtime_factor", "timing", "seed", "scenario", "sensors", "faults",
 }  # fmt: skip
 WALL_KEYS = {"wall_s", "realtime_factor", "timing", "nmpc_ms", "nmpc_overruns"}
