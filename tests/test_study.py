@@ -263,7 +263,7 @@ def test_the_shipped_studies_load_with_their_sizes() -> None:
     sizes = {p.stem: load_study(p) for p in STUDIES}
     # Only the fault studies (written with cases) have cases: the others' study.json pins are
     # what they were before cases existed.
-    with_cases = {"faults", "degraded_mode"}
+    with_cases = {"faults", "degraded_mode", "degraded_mode_robust"}
     assert not any("cases" in s.identity() or s.cases for name, s in sizes.items() if name not in with_cases)
     faults = sizes["faults"]
     assert len(faults.cases) == 30 and len(faults.runs()) == 30 * 20 and min(faults.seeds) >= 1000
