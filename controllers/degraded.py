@@ -31,7 +31,8 @@ DEGRADED_MODES = ("stop", "avoid")
 # How fast the dead-reckoned position may drift from the truth (m/s): the ESO's velocity error
 # held over the blackout. Measured on the tuning seeds 3500-3509 (paper_curve_2obs, camera
 # blacked out for 10 s at 25-35 s): the largest dead-reckoned position error over the blackout
-# divided by its age (docs/results.md, "A degraded mode that still avoids").
+# divided by its age was 0.024 m/s; 0.03 keeps a margin (docs/results.md, "A degraded mode that
+# still avoids").
 DEAD_RECKONING_SPEED_ERROR_MPS = 0.03
 
 # The evasive plan (after failed solves), a dynamic-window search (Fox, Burgard and Thrun 1997)
