@@ -7,9 +7,9 @@ import json
 
 import numpy as np
 import pytest
-from conftest import ROOT, run_twin
+from conftest import ROOT, assert_same_run, run_twin, without_wall
 
-from twin.run.loop import ClosedLoop, RunResult, timeseries_columns
+from twin.run.loop import ClosedLoop, timeseries_columns
 from twin.scenario import load_scenario
 
 SUMMARY_KEYS = {
@@ -18,7 +18,6 @@ SUMMARY_KEYS = {
     "nmpc_failures", "nmpc_overruns", "sim_s",
     "wall_s", "realtime_factor", "timing", "seed", "scenario", "sensors", "faults",
 }  # fmt: skip
-WALL_KEYS = {"wall_s", "realtime_factor", "timing", "nmpc_ms", "nmpc_overruns"}
 TIMING_KEYS = {"physics_s", "solver_s", "camera_s", "sonar_s", "other_s"}
 
 
@@ -117,9 +116,7 @@ def test_missed_frames_make_the_eso_coast() -> None:
 @pytest.mark.slow
 def test_same_seed_same_summary(one_obstacle_run: dict) -> None:
     again = ClosedLoop(load_scenario(ROOT / "scenarios" / "paper_curve_1obs.toml"), seed=0).run().summary
-    assert {k: v for k, v in again.items() if k not in WALL_KEYS} == {
-        k: v for k, v in one_obstacle_run.items() if k not in WALL_KEYS
-    }
+    assert without_wall(again) == without_wall(one_obstacle_run)
 
 
 @pytest.mark.slow
@@ -212,17 +209,6 @@ def test_any_object_with_the_four_methods_can_be_the_controller() -> None:
     assert s["timing"]["solver_s"] == 0.0  # no NMPC of the twin's ran: its time is the user's
 
 
-def _assert_same_run(a: RunResult, b: RunResult) -> None:
-    """Two runs equal to the bit: every summary field and time-series value but the machine's
-    timings (WALL_KEYS, the measured solve time)."""
-    assert {k: v for k, v in a.summary.items() if k not in WALL_KEYS} == {
-        k: v for k, v in b.summary.items() if k not in WALL_KEYS
-    }
-    skip = a.columns.index("nmpc_ms")
-    keep_cols = [i for i in range(len(a.columns)) if i != skip]
-    np.testing.assert_array_equal(a.rows[:, keep_cols], b.rows[:, keep_cols])
-
-
 def test_kept_render_contexts_give_a_new_ones_run() -> None:
     """A rendered run whose camera takes the contexts the last run's gave back (what a study
     worker's second run does) is, to the bit, the run with new contexts."""
@@ -238,7 +224,7 @@ def test_kept_render_contexts_give_a_new_ones_run() -> None:
     camera.free_kept_render_contexts()
     new = ClosedLoop(sc, seed=4).run()
     assert kept.summary["sensors"]["camera"]["frames"] == 81  # 10 Hz for 8 s, t = 0 included
-    _assert_same_run(kept, new)
+    assert_same_run(kept, new)
 
 
 @pytest.mark.parametrize("solver", ["ipopt", "sqp_codegen"])
@@ -259,4 +245,4 @@ def test_a_kept_nmpc_gives_a_new_ones_run(solver: str) -> None:
     kept = ClosedLoop(sc, seed=4, make_nmpc=pool).run()
     new = ClosedLoop(sc, seed=4).run()
     assert pool.built == 1
-    _assert_same_run(kept, new)
+    assert_same_run(kept, new)

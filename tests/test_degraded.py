@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import ROOT, run_twin
+from conftest import FAULT_SCENARIO, FAULT_SENSORS, FAULT_TS, assert_same_run, run_twin, without_wall
 from scipy.integrate import solve_ivp
 
 from controllers.autopilot import carry_pose
@@ -25,15 +25,7 @@ from twin.run.loop import ClosedLoop
 from twin.run.metrics import REVERSING_MPS
 from twin.scenario import load_scenario
 
-SCENARIO = ROOT / "scenarios" / "paper_curve_2obs.toml"
-BASE = {
-    "controller.solver": '"sqp_codegen"',
-    "sensors.camera.mode": '"ideal"',
-    "sensors.camera.rate_hz": 10.0,
-    "sensors.camera.latency_s": 0.05,
-}
-TS = 0.2  # the scenario's control period (s)
-MACHINE = ("wall_s", "realtime_factor", "timing", "nmpc_ms", "nmpc_overruns")
+SCENARIO, BASE, TS = FAULT_SCENARIO, FAULT_SENSORS, FAULT_TS
 
 
 def loop(mode: str, seed: int, duration_s: float | None = None, **overrides: object) -> ClosedLoop:
@@ -47,20 +39,13 @@ def series(res) -> dict[str, np.ndarray]:
     return {c: res.rows[:, i] for i, c in enumerate(res.columns)}
 
 
-def without_machine(summary: dict) -> dict:
-    return {k: v for k, v in summary.items() if k not in MACHINE}
-
-
 def test_avoid_is_the_stop_run_bit_for_bit_while_no_limit_is_passed() -> None:
     """The degraded mode acts only past a limit: without one the two modes are the same run."""
     a = loop("stop", 0, 25.0).run()
     b = loop("avoid", 0, 25.0).run()
     assert a.summary["faults"]["autopilot"]["degraded_s"] == 0.0
-    assert without_machine(a.summary) == without_machine(b.summary)
-    sa, sb = series(a), series(b)
-    for c in a.columns:
-        if c != "nmpc_ms":
-            np.testing.assert_array_equal(sa[c], sb[c], err_msg=c)
+    assert_same_run(a, b)
+    sa = series(a)
     # reversing_s: the cycles that start with the true surge below -0.02 m/s, times Ts.
     assert a.summary["reversing_s"] == pytest.approx(np.count_nonzero(sa["u"] < REVERSING_MPS) * TS)
 
@@ -80,7 +65,7 @@ def test_without_the_eso_an_old_pose_still_stops_the_fins() -> None:
     a = loop("stop", 0, 16.0, **over).run()
     b = loop("avoid", 0, 16.0, **over).run()
     assert a.summary["faults"]["autopilot"]["pose_lost_s"] == pytest.approx(11 * TS)
-    assert without_machine(a.summary) == without_machine(b.summary)
+    assert without_wall(a.summary) == without_wall(b.summary)
     np.testing.assert_array_equal(series(a)["fin_left_hz"], series(b)["fin_left_hz"])
 
 

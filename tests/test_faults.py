@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, run_twin
+from conftest import FAULT_SCENARIO, FAULT_SENSORS, FAULT_TS, run_twin
 
 from sensors.sonar import ScanningSonar
 from twin.run.faults import ActuatorFaults, in_sector
@@ -23,14 +23,7 @@ from twin.run.loop import ClosedLoop
 from twin.scenario import Scenario, load_scenario
 from twin.study import load_study
 
-SCENARIO = ROOT / "scenarios" / "paper_curve_2obs.toml"
-BASE = {
-    "controller.solver": '"sqp_codegen"',
-    "sensors.camera.mode": '"ideal"',
-    "sensors.camera.rate_hz": 10.0,
-    "sensors.camera.latency_s": 0.05,
-}
-TS = 0.2  # the scenario's control period (s)
+SCENARIO, BASE, TS = FAULT_SCENARIO, FAULT_SENSORS, FAULT_TS
 
 
 def scenario(duration_s: float, **faults: object) -> Scenario:
