@@ -404,7 +404,7 @@ class Planner:
         pose_old = est.pose_age_s > cfg.pose_timeout_s
         # Without the ESO there is nothing to dead-reckon with: an old pose still stops the fins.
         if cfg.degraded_mode == "avoid" and (cfg.use_eso or not pose_old):
-            solver_bad = self._failures > cfg.max_failed_solves
+            solver_bad = stop == "solver"  # _decide puts the failed solves first
             degraded = "+".join(w for w, on in (("pose", pose_old), ("solver", solver_bad)) if on)
             if solver_bad:  # the evasive plan, not the fins off
                 fins = cfg.fins
